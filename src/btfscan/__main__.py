@@ -1,0 +1,5 @@
+import sys
+
+from btfscan.cli import main
+
+sys.exit(main())

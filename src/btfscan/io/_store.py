@@ -1,0 +1,338 @@
+"""The image-set store: a Zarr v3 group for slice sets and BTFs (SPEC §6).
+
+Writes go to ``<name>.partial`` with the attribute ``complete = false``; only
+:meth:`ImageSetWriter.close` marks the store complete and renames it into
+place, so an interrupted write can never be opened as a finished dataset.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from numpy.typing import ArrayLike, NDArray
+
+from btfscan import __version__
+from btfscan._errors import BtfscanError
+from btfscan.geometry import SliceSpec, circular_difference
+
+FORMAT_NAME = "btfscan-imageset"
+FORMAT_VERSION = 1
+KINDS = ("btf", "slices")
+SAMPLINGS = ("utia81", "slices", "custom")
+PARTIAL_SUFFIX = ".partial"
+
+
+def _default_chunks(n: int, h: int, w: int, kind: str) -> tuple[int, int, int, int]:
+    # Reconstruction reads all images of a block of texels, viewers read one
+    # image: 64×64 texel tiles over a moderate run of images serve both.
+    cn = min(n, 81) if kind == "btf" else min(n, 512)
+    return (max(cn, 1), min(h, 64), min(w, 64), 3)
+
+
+def _compressors() -> Any:
+    from zarr.codecs import BloscCodec
+
+    # lz4 + byte shuffle: fast enough to keep up with reconstruction output.
+    return [BloscCodec(cname="lz4", clevel=3, shuffle="shuffle")]
+
+
+class ImageSet:
+    """A lazily opened image set. Use :func:`open_imageset` to get one."""
+
+    def __init__(self, path: Path, group: zarr.Group):
+        self.path = path
+        self._group = group
+        self.attrs: dict[str, Any] = dict(group.attrs)
+        self.images: zarr.Array = group["images"]  # type: ignore[assignment]
+        self.directions: NDArray[np.float64] = np.asarray(group["directions"][...], dtype=np.float64)
+        self.slice_index: NDArray[np.int64] | None = (
+            np.asarray(group["slice_index"][...], dtype=np.int64) if "slice_index" in group else None
+        )
+
+    # --- metadata -----------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return tuple(self.images.shape)  # type: ignore[return-value]
+
+    @property
+    def n_images(self) -> int:
+        return self.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.shape[2]
+
+    @property
+    def kind(self) -> str:
+        return str(self.attrs["kind"])
+
+    @property
+    def sampling(self) -> str:
+        return str(self.attrs["sampling"])
+
+    @property
+    def pixel_pitch_mm(self) -> float | None:
+        v = self.attrs.get("pixel_pitch_mm")
+        return None if v is None else float(v)
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return dict(self.attrs.get("provenance", {}))
+
+    @property
+    def slices(self) -> list[SliceSpec]:
+        """Per slice (index 0–7 of ``slice_index``) its kind and nominal elevations."""
+        return [SliceSpec.from_dict(d) for d in self.attrs.get("slices", [])]
+
+    def __repr__(self) -> str:
+        return f"ImageSet({str(self.path)!r}, kind={self.kind!r}, sampling={self.sampling!r}, shape={self.shape})"
+
+    # --- reading ------------------------------------------------------------------
+    def image(self, n: int) -> NDArray[np.float32]:
+        """Image ``n`` as float32 (H, W, 3)."""
+        if not -self.n_images <= n < self.n_images:
+            raise BtfscanError(f"{self.path}: image index {n} out of range 0..{self.n_images - 1}")
+        return np.asarray(self.images[n], dtype=np.float32)
+
+    def index_of(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, *, tol: float = 1e-3) -> int:
+        """Index of the image with exactly these directions (degrees; azimuth ignored at θ = 0)."""
+        d = self.directions
+        ok = (np.abs(d[:, 0] - theta_i) < tol) & (np.abs(d[:, 2] - theta_v) < tol)
+        if theta_i > tol:
+            ok &= np.abs(circular_difference(d[:, 1], phi_i)) < tol
+        if theta_v > tol:
+            ok &= np.abs(circular_difference(d[:, 3], phi_v)) < tol
+        hit = np.nonzero(ok)[0]
+        if hit.size == 0:
+            raise BtfscanError(
+                f"{self.path}: no image at θi={theta_i}°, φi={phi_i}°, θv={theta_v}°, φv={phi_v}°"
+            )
+        return int(hit[0])
+
+    def image_at(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float) -> NDArray[np.float32]:
+        """The image for light (θi, φi) and view (θv, φv), in degrees."""
+        return self.image(self.index_of(theta_i, phi_i, theta_v, phi_v))
+
+    def texels(self, rows: slice, cols: slice) -> NDArray[np.float32]:
+        """All images of a block of texels: float32 (N, h, w, 3)."""
+        return np.asarray(self.images[:, rows, cols, :], dtype=np.float32)
+
+    def to_dask(self, chunks: Any = None):
+        """The images as a lazy dask array (N, H, W, 3)."""
+        import dask.array as da
+
+        arr = da.from_zarr(self.images)
+        return arr if chunks is None else arr.rechunk(chunks)
+
+
+class ImageSetWriter:
+    """Writes an image set to ``<path>.partial`` and renames it into place on :meth:`close`.
+
+    Use as a context manager; an exception inside the block leaves only the
+    ``.partial`` folder, which :func:`open_imageset` refuses.
+    """
+
+    def __init__(self, path: Path, group: zarr.Group):
+        self.path = path
+        self.partial_path = Path(str(path) + PARTIAL_SUFFIX)
+        self._group = group
+        self.images: zarr.Array = group["images"]  # type: ignore[assignment]
+        self.closed = False
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return tuple(self.images.shape)  # type: ignore[return-value]
+
+    def write(self, start: int, images: ArrayLike) -> None:
+        """Write images ``start .. start + len(images)``, each (H, W, 3)."""
+        arr = np.asarray(images)
+        n, h, w = self.shape[:3]
+        if arr.ndim != 4 or arr.shape[1:] != (h, w, 3):
+            raise BtfscanError(f"{self.path}: images to write must be (n, {h}, {w}, 3), got {arr.shape}")
+        if start < 0 or start + arr.shape[0] > n:
+            raise BtfscanError(f"{self.path}: images {start}..{start + arr.shape[0] - 1} exceed the {n} images")
+        self.images[start : start + arr.shape[0]] = arr.astype(self.images.dtype, copy=False)
+
+    def write_block(self, rows: slice, cols: slice, block: ArrayLike) -> None:
+        """Write all images of a block of texels: (N, h, w, 3)."""
+        arr = np.asarray(block)
+        self.images[:, rows, cols, :] = arr.astype(self.images.dtype, copy=False)
+
+    def update_attrs(self, **attrs: Any) -> None:
+        self._group.attrs.update(attrs)
+
+    def add_array(self, name: str, data: ArrayLike) -> None:
+        """Store an extra array (e.g. fitted parameter maps) in the group."""
+        data = np.asarray(data)
+        arr = self._group.create_array(name, shape=data.shape, dtype=data.dtype, overwrite=True)
+        arr[...] = data
+
+    def close(self) -> Path:
+        """Mark complete and move into place; returns the final path."""
+        if self.closed:
+            return self.path
+        self._group.attrs["complete"] = True
+        if self.path.exists():
+            shutil.rmtree(self.path)
+        os.replace(self.partial_path, self.path)
+        self.closed = True
+        return self.path
+
+    def abort(self) -> None:
+        """Leave the incomplete store behind under its ``.partial`` name."""
+        self.closed = True
+
+    def __enter__(self) -> "ImageSetWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _check_path(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if not p.name.endswith(".zarr"):
+        raise BtfscanError(f"{p}: an image set's name must end in '.zarr'")
+    return p
+
+
+def create_imageset(
+    path: str | os.PathLike,
+    *,
+    directions: ArrayLike,
+    height: int,
+    width: int,
+    kind: str,
+    sampling: str,
+    dtype: str | np.dtype = "float16",
+    pixel_pitch_mm: float | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    slice_index: ArrayLike | None = None,
+    slices: Sequence[SliceSpec] | None = None,
+    chunks: tuple[int, int, int, int] | None = None,
+    extra_attrs: Mapping[str, Any] | None = None,
+) -> ImageSetWriter:
+    """Start writing an image set; any stale ``.partial`` of the same name is removed."""
+    p = _check_path(path)
+    if kind not in KINDS:
+        raise BtfscanError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
+    if sampling not in SAMPLINGS:
+        raise BtfscanError(f"sampling must be one of {', '.join(map(repr, SAMPLINGS))}, got {sampling!r}")
+    dt = np.dtype(dtype)
+    if dt not in (np.float16, np.float32):
+        raise BtfscanError(f"image dtype must be float16 or float32, got {dt}")
+    dirs = np.asarray(directions, dtype=np.float64)
+    if dirs.ndim != 2 or dirs.shape[1] != 4:
+        raise BtfscanError(f"directions must be (N, 4) rows θi, φi, θv, φv, got shape {dirs.shape}")
+    n = dirs.shape[0]
+    if kind == "slices":
+        if slice_index is None or slices is None:
+            raise BtfscanError("a slice set needs slice_index (per image) and slices (per slice)")
+    if slice_index is not None:
+        si = np.asarray(slice_index, dtype=np.int64)
+        if si.shape != (n,):
+            raise BtfscanError(f"slice_index must have one entry per image ({n}), got shape {si.shape}")
+        if slices is not None and (si.min(initial=0) < 0 or si.max(initial=0) >= len(slices)):
+            raise BtfscanError(f"slice_index values must lie in 0..{len(slices) - 1}")
+    partial = Path(str(p) + PARTIAL_SUFFIX)
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    group = zarr.open_group(str(partial), mode="w", zarr_format=3)
+    attrs: dict[str, Any] = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "complete": False,
+        "kind": kind,
+        "sampling": sampling,
+        "pixel_pitch_mm": None if pixel_pitch_mm is None else float(pixel_pitch_mm),
+        "value_convention": "linear RGB (sRGB primaries, D65); white Lambertian reads cos(theta_i)",
+        "provenance": {"tool": "btfscan", "tool_version": __version__, **(provenance or {})},
+    }
+    if slices is not None:
+        attrs["slices"] = [s.to_dict() for s in slices]
+    attrs.update(extra_attrs or {})
+    group.attrs.update(attrs)
+    group.create_array(
+        "images",
+        shape=(n, int(height), int(width), 3),
+        dtype=dt,
+        chunks=chunks or _default_chunks(n, int(height), int(width), kind),
+        compressors=_compressors(),
+        fill_value=0,
+    )
+    d = group.create_array("directions", shape=dirs.shape, dtype=np.float64)
+    d[...] = dirs
+    if slice_index is not None:
+        s = group.create_array("slice_index", shape=(n,), dtype=np.int8)
+        s[...] = np.asarray(slice_index, dtype=np.int8)
+    return ImageSetWriter(p, group)
+
+
+def write_imageset(path: str | os.PathLike, images: ArrayLike, directions: ArrayLike, **kwargs: Any) -> Path:
+    """Write a whole in-memory image set (N, H, W, 3) at once; returns its path."""
+    arr = np.asarray(images)
+    if arr.ndim != 4 or arr.shape[-1] != 3:
+        raise BtfscanError(f"images must be (N, H, W, 3), got shape {arr.shape}")
+    with create_imageset(path, directions=directions, height=arr.shape[1], width=arr.shape[2], **kwargs) as w:
+        if np.asarray(directions).shape[0] != arr.shape[0]:
+            raise BtfscanError(f"{len(directions)} directions for {arr.shape[0]} images")
+        w.write(0, arr)
+    return w.path
+
+
+def open_imageset(path: str | os.PathLike, *, kind: str | None = None) -> ImageSet:
+    """Open an image set lazily, checking that it is complete and consistent.
+
+    ``kind`` (``"btf"`` or ``"slices"``), if given, is required of the store.
+    """
+    p = Path(path)
+    if not p.exists():
+        partial = Path(str(p) + PARTIAL_SUFFIX)
+        hint = f" (an interrupted write left {partial.name}; run the command again)" if partial.exists() else ""
+        raise BtfscanError(f"{p}: no such image set{hint}")
+    if not p.is_dir():
+        raise BtfscanError(f"{p}: not an image set (expected a Zarr v3 folder ending in .zarr)")
+    try:
+        group = zarr.open_group(str(p), mode="r")
+    except Exception as exc:  # zarr raises several types for non-stores
+        raise BtfscanError(f"{p}: not a Zarr group ({type(exc).__name__}: {exc})") from None
+    attrs = dict(group.attrs)
+    if attrs.get("format") != FORMAT_NAME:
+        raise BtfscanError(f"{p}: not a btfscan image set (attribute 'format' is {attrs.get('format')!r})")
+    if not attrs.get("complete", False):
+        raise BtfscanError(f"{p}: incomplete image set (its write was interrupted); write it again")
+    for name in ("images", "directions"):
+        if name not in group:
+            raise BtfscanError(f"{p}: missing array '{name}'")
+    images, dirs = group["images"], group["directions"]
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise BtfscanError(f"{p}: 'images' must be (N, H, W, 3), got shape {images.shape}")
+    if dirs.shape != (images.shape[0], 4):
+        raise BtfscanError(
+            f"{p}: 'directions' has shape {dirs.shape}, expected ({images.shape[0]}, 4) to match 'images'"
+        )
+    if "slice_index" in group and group["slice_index"].shape != (images.shape[0],):
+        raise BtfscanError(
+            f"{p}: 'slice_index' has shape {group['slice_index'].shape}, expected ({images.shape[0]},)"
+        )
+    if attrs.get("kind") not in KINDS:
+        raise BtfscanError(f"{p}: attribute 'kind' is {attrs.get('kind')!r}, expected one of {KINDS}")
+    if kind is not None and attrs["kind"] != kind:
+        raise BtfscanError(f"{p}: expected a {kind!r} image set, this one is {attrs['kind']!r}")
+    if attrs["kind"] == "slices" and ("slice_index" not in group or "slices" not in attrs):
+        raise BtfscanError(f"{p}: a slice set needs 'slice_index' and the 'slices' attribute")
+    return ImageSet(p, group)
