@@ -23,6 +23,7 @@ _CLI_MODULES = (
     "btfscan.process._cli",
     "btfscan.reconstruct._cli",
     "btfscan.evaluate._cli",
+    "btfscan.io._cli",
 )
 
 

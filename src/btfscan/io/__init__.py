@@ -37,3 +37,33 @@ __all__ = [
     "open_imageset",
     "write_imageset",
 ]
+
+# Capture folder and UTIA BRDF (engineer "simulator"; docs/capture-format.md)
+from btfscan.io._capture import (  # noqa: E402
+    Board,
+    Calibration,
+    Camera,
+    Capture,
+    Chart,
+    ChartData,
+    Gantry,
+    Rig,
+    SliceEntry,
+    default_rig,
+    load_capture,
+    load_chart,
+    load_rig,
+    load_truth,
+    recording_order,
+    save_rig,
+)
+from btfscan.io._utia_brdf import UtiaBrdf, black_reference_brdf, read_utia_brdf, write_utia_brdf  # noqa: E402
+
+__all__ += [
+    "Board", "Calibration", "Camera", "Capture", "Chart", "ChartData", "Gantry", "Rig", "SliceEntry",
+    "default_rig", "load_capture", "load_chart", "load_rig", "load_truth", "recording_order", "save_rig",
+    "UtiaBrdf", "black_reference_brdf", "read_utia_brdf", "write_utia_brdf",
+]
+from btfscan.io._utia_btf import export_utia, import_utia, scan_utia, utia_names  # noqa: E402
+
+__all__ += ["export_utia", "import_utia", "scan_utia", "utia_names"]

@@ -1,0 +1,48 @@
+"""`btfscan materials` and `btfscan reference` (issue 2 part 4)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("materials", help="list the procedural reference materials",
+                              description="List the procedural materials with a one-line description "
+                                          "(* marks the seven look-alikes of the paper's samples).")
+    p.set_defaults(func=_cmd_materials)
+
+    p = subparsers.add_parser("reference", help="write the dense 81x81 BTF of a material patch",
+                              description="Write the dense 81x81 BTF (UTIA sampling, float16) of an NxN "
+                                          "texel patch of a procedural material.")
+    p.add_argument("name", help="material name (see `btfscan materials`)")
+    p.add_argument("--size", type=int, required=True, help="patch size in texels (N x N)")
+    p.add_argument("--out", required=True, help="output image set (name ending in .zarr)")
+    p.add_argument("--pitch-mm", type=float, default=0.0747, help="texel pitch in mm (default 0.0747, 340 DPI)")
+    p.add_argument("--seed", type=int, default=0, help="texture seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_reference)
+
+
+def _cmd_materials(args: argparse.Namespace) -> int:
+    from btfscan.materials import REFERENCE_MATERIALS, list_materials
+
+    items = list_materials()
+    width = max(len(n) for n, _ in items)
+    for name, desc in items:
+        mark = "*" if name in REFERENCE_MATERIALS else " "
+        print(f"{mark} {name:<{width}}  {desc}")
+    return 0
+
+
+def _cmd_reference(args: argparse.Namespace) -> int:
+    from btfscan import BtfscanError
+    from btfscan.materials import get_material, write_reference
+
+    if args.size < 1:
+        raise BtfscanError(f"--size must be a positive number of texels, got {args.size}")
+    if not args.pitch_mm > 0:
+        raise BtfscanError(f"--pitch-mm must be > 0, got {args.pitch_mm}")
+    mat = get_material(args.name, seed=args.seed)
+    path = write_reference(mat, args.out, size=args.size, pitch_mm=args.pitch_mm, progress=not args.no_progress)
+    print(path)
+    return 0

@@ -1,0 +1,142 @@
+"""Accuracy of ``btfscan process`` against a simulated capture's truth (issue 4 targets).
+
+``btfscan process-accuracy CAPTURE --slices SLICES.zarr [--docs docs/processing.md]`` compares
+the slice set with ``CAPTURE/truth/`` and, with ``--docs``, writes the table between the markers
+``<!-- accuracy:start -->`` and ``<!-- accuracy:end -->`` of the docs file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from btfscan._errors import BtfscanError
+from btfscan.geometry import circular_difference
+
+TARGETS = {
+    "theta_v_rms_deg": 0.5,
+    "phi_v_rms_deg": 0.5,
+    "corner_rms_px": 0.5,
+    "height_error_mm": 0.05,
+    "exposure_residual_pct": 2.0,
+    "delta_e2000_mean": 2.0,
+}
+
+
+def _tilt_rotation(tilt_deg) -> np.ndarray:
+    ax, ay = np.radians(tilt_deg[0]), np.radians(tilt_deg[1])
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    return ry @ rx
+
+
+def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> dict:
+    """Metrics of a processed slice set against the capture's truth (see :data:`TARGETS`)."""
+    import zarr
+
+    from btfscan.io import load_capture, load_truth, open_imageset
+    from btfscan.process._register import SamplePlane, projection_map
+
+    cap = load_capture(capture_dir)
+    if cap.truth is None:
+        raise BtfscanError(f"{cap.root}: no truth/ folder (only simulated captures can be checked)")
+    meta, cols = load_truth(cap)
+    ds = open_imageset(slices_path, kind="slices")
+    g = zarr.open_group(str(ds.path), mode="r")
+    frames = np.asarray(g["frame_index"][...])
+    meas = np.asarray(g["measured_directions"][...])
+    kscale = np.asarray(g["exposure_factor"][...])
+    prov = ds.provenance
+    order = sorted(cap.rig.slices, key=cap.rig.canonical_index)
+    names = np.array([order[i].name for i in ds.slice_index])
+    key = {(s, int(f)): i for i, (s, f) in enumerate(zip(cols["slice"], cols["frame"]))}
+    try:
+        rows = np.array([key[(n, int(f))] for n, f in zip(names, frames)])
+    except KeyError as exc:
+        raise BtfscanError(f"{cap.root}/truth/frames.csv: no row for slice/frame {exc}") from None
+    d_tv = meas[:, 2] - cols["theta_v"][rows]
+    d_pv = circular_difference(meas[:, 3], cols["phi_v"][rows])
+    d_ti = meas[:, 0] - cols["theta_i"][rows]
+    d_pi = circular_difference(meas[:, 1], cols["phi_i"][rows])
+    # exposure: K at the centre × true exposure is constant when compensation is exact
+    prod = kscale * cols["exposure"][rows]
+    expo_res = []
+    for sl in np.unique(ds.slice_index):
+        p = prod[ds.slice_index == sl]
+        expo_res.append(p / np.median(p) - 1)
+    expo_res = np.concatenate(expo_res)
+    # registration: where our maps sample the crop's corners versus where the truth puts them
+    depth = float(meta.get("sample_depth_mm", np.nan))
+    tilt = meta.get("sample_tilt_deg", [0.0, 0.0])
+    plane = SamplePlane(**prov["plane"]["plane"])
+    cam = prov["camera"]
+    K_est, dist_est = np.asarray(cam["K"]), np.asarray(cam["dist"])
+    K_true = np.asarray(meta["camera_matrix"], float)
+    dist_true = np.asarray(meta["dist_coeffs"], float)
+    board = cap.rig.board
+    half = board.crop_size_mm / 2 - board.crop_pitch_mm / 2
+    corners_mm = np.array([[-half, half], [half, half], [half, -half], [-half, -half]])
+    R_t = _tilt_rotation(tilt)
+    pts_true = (R_t @ np.column_stack([corners_mm, np.zeros(4)]).T).T + np.array([0, 0, -depth])
+    errs = []
+    rv_est = np.asarray(g["rvec"][...]) if "rvec" in g else None
+    tv_est = np.asarray(g["tvec"][...]) if "tvec" in g else None
+    if rv_est is not None:
+        for k in range(len(frames)):
+            r = rows[k]
+            rv_t = np.array([cols["rvec_x"][r], cols["rvec_y"][r], cols["rvec_z"][r]])
+            tv_t = np.array([cols["tvec_x"][r], cols["tvec_y"][r], cols["tvec_z"][r]])
+            p_true, _ = cv2.projectPoints(pts_true, rv_t, tv_t, K_true, dist_true)
+            p_est = []
+            for (x, y) in corners_mm:
+                pm = projection_map(rv_est[k], tv_est[k], K_est, dist_est, size=1, pitch_mm=1.0, origin_mm=(x, y),
+                                    plane=plane)
+                p_est.append(pm.reshape(2))
+            raw_err = np.linalg.norm(p_true.reshape(4, 2) - np.array(p_est), axis=1)
+            # in registered pixels: raw px -> mm on the sample (local scale) -> crop pixels
+            px_per_mm = np.linalg.norm(p_true.reshape(4, 2)[1] - p_true.reshape(4, 2)[0]) / (2 * half)
+            errs.append(raw_err / px_per_mm / board.crop_pitch_mm)
+    errs = np.concatenate(errs) if errs else np.array([np.nan])
+    return {
+        "images": int(len(frames)),
+        "theta_v_rms_deg": float(np.sqrt(np.mean(d_tv**2))),
+        "phi_v_rms_deg": float(np.sqrt(np.mean(d_pv**2))),
+        "theta_i_rms_deg": float(np.sqrt(np.mean(d_ti**2))),
+        "phi_i_rms_deg": float(np.sqrt(np.mean(d_pi**2))),
+        "corner_rms_px": float(np.sqrt(np.mean(errs**2))),
+        "height_mm": float(plane.height_mm),
+        "height_true_mm": depth,
+        "height_error_mm": float(abs(plane.height_mm - depth)),
+        "exposure_residual_pct": float(100 * np.sqrt(np.mean(expo_res**2))),
+        "delta_e2000_mean": float(prov.get("delta_e2000_mean", np.nan)),
+        "stage_times_s": prov.get("stage_times_s", {}),
+    }
+
+
+def format_table(results: dict[str, dict], *, command: str) -> str:
+    lines = [f"Measured with `{command}`.", "",
+             "| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
+             "θi RMS ° (rig) | process s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['theta_v_rms_deg']:.3f} | {r['phi_v_rms_deg']:.3f} | {r['corner_rms_px']:.2f} | "
+                     f"{r['height_error_mm']:.3f} | {r['exposure_residual_pct']:.2f} | {r['delta_e2000_mean']:.2f} | "
+                     f"{r['theta_i_rms_deg']:.2f} | {r['stage_times_s'].get('total', float('nan')):.1f} |")
+    lines.append("| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 90 (full size) |")
+    return "\n".join(lines)
+
+
+def write_docs_table(docs: str | os.PathLike, table: str) -> Path:
+    p = Path(docs)
+    text = p.read_text() if p.exists() else ""
+    block = f"<!-- accuracy:start -->\n{table}\n<!-- accuracy:end -->"
+    if "<!-- accuracy:start -->" in text:
+        text = re.sub(r"<!-- accuracy:start -->.*?<!-- accuracy:end -->", lambda m: block, text, flags=re.S)
+    else:
+        text = text.rstrip() + "\n\n## Accuracy against the simulator's truth\n\n" + block + "\n"
+    p.write_text(text)
+    return p

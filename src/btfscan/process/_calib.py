@@ -1,0 +1,113 @@
+"""Stage 2: camera calibration from a checkerboard recording and removal of lens distortion
+(paper §IV-C, Bouguet's method = OpenCV's calibrateCamera; SPEC §4.2)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from btfscan._errors import BtfscanError
+
+
+@dataclass
+class CameraModel:
+    """Pinhole intrinsics ``K`` (3×3, pixels) and OpenCV distortion ``dist`` (k1 k2 p1 p2 k3)."""
+
+    K: NDArray[np.float64]
+    dist: NDArray[np.float64]
+    width: int
+    height: int
+    rms: float = 0.0
+    n_views: int = 0
+
+    def to_dict(self) -> dict:
+        return {"K": np.asarray(self.K).tolist(), "dist": np.asarray(self.dist).ravel().tolist(),
+                "width": self.width, "height": self.height, "rms": self.rms, "n_views": self.n_views}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CameraModel":
+        return cls(np.asarray(d["K"], float), np.asarray(d["dist"], float), int(d["width"]), int(d["height"]),
+                   float(d.get("rms", 0.0)), int(d.get("n_views", 0)))
+
+
+def find_checkerboard(gray: NDArray[np.uint8], pattern: tuple[int, int], *, detect_width: int = 640):
+    """Inner corners (n, 2) of a checkerboard of ``pattern`` = (columns, rows) inner corners, or None.
+
+    Detection runs on a copy downscaled to ``detect_width``; corners are refined at full size
+    with :func:`cv2.cornerSubPix`.
+    """
+    h, w = gray.shape[:2]
+    s = min(1.0, detect_width / w)
+    small = cv2.resize(gray, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else gray
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(small, pattern, flags=flags)
+    if not found:
+        return None
+    corners = corners.reshape(-1, 2) / s
+    # refine window: a third of the smallest square spacing, at least 3 px
+    d = np.linalg.norm(np.diff(corners.reshape(pattern[1], pattern[0], 2), axis=1), axis=-1).min()
+    win = int(max(3, min(11, d / 3)))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    c = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
+    return c.reshape(-1, 2).astype(np.float64)
+
+
+def calibrate_camera(
+    frames,
+    *,
+    pattern: tuple[int, int],
+    square_mm: float,
+    min_views: int = 5,
+    label: str = "calibration",
+    progress: bool = True,
+) -> CameraModel:
+    """Calibrate from an iterable of frames (uint8 gray or RGB) showing the checkerboard.
+
+    ``pattern`` is (columns, rows) of inner corners. Raises :class:`BtfscanError` naming
+    ``label`` when fewer than ``min_views`` frames show the whole pattern.
+    """
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0: pattern[0], 0: pattern[1]].T.reshape(-1, 2) * float(square_mm)
+    obj_pts, img_pts = [], []
+    size = None
+    n_seen = 0
+    for f in tqdm(frames, desc="calibrate", unit="frame", disable=None if progress else True, leave=False):
+        g = f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)
+        size = (g.shape[1], g.shape[0])
+        n_seen += 1
+        c = find_checkerboard(g, pattern)
+        if c is not None:
+            obj_pts.append(obj)
+            img_pts.append(c.astype(np.float32))
+    if len(img_pts) < min_views:
+        raise BtfscanError(
+            f"{label}: the {pattern[0]}×{pattern[1]} checkerboard was found in {len(img_pts)} of {n_seen} frames; "
+            f"expected at least {min_views}"
+        )
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj_pts, img_pts, size, None, None,
+                                             flags=cv2.CALIB_FIX_K3)
+    return CameraModel(np.asarray(K, float), np.asarray(dist, float).ravel(), size[0], size[1], float(rms),
+                       len(img_pts))
+
+
+class Undistorter:
+    """Removes lens distortion with precomputed maps; the output keeps the camera matrix ``K``
+    (so poses are solved with zero distortion afterwards)."""
+
+    def __init__(self, camera: CameraModel):
+        self.camera = camera
+        self.map1, self.map2 = cv2.initUndistortRectifyMap(
+            camera.K, camera.dist, None, camera.K, (camera.width, camera.height), cv2.CV_16SC2
+        )
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        if image.shape[1] != self.camera.width or image.shape[0] != self.camera.height:
+            raise BtfscanError(
+                f"frame of {image.shape[1]}×{image.shape[0]} px, but the camera was calibrated at "
+                f"{self.camera.width}×{self.camera.height}"
+            )
+        return cv2.remap(image, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

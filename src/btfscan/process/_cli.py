@@ -1,0 +1,71 @@
+"""``btfscan process CAPTURE_DIR --out slices.zarr [--report DIR]`` (issue 4)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from btfscan.process._pipeline import ProcessSettings
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "process",
+        help="capture folder (8 videos + calibration + targets) -> registered, calibrated slice set",
+        description="Process a capture folder (docs/capture-format.md) into a slice set (SPEC §4). "
+        "Stage results are cached in OUT.work/, so an interrupted run resumes.",
+    )
+    p.add_argument("capture", help="capture folder with rig.toml")
+    p.add_argument("--out", required=True, help="output slice set (.zarr)")
+    p.add_argument("--report", default=None, metavar="DIR", help="write an HTML report into DIR")
+    d = ProcessSettings()
+    p.add_argument("--no-plane-fit", action="store_true", help="skip the height/tilt fit (sample on the border plane)")
+    p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid)")
+    p.add_argument("--no-colour", action="store_true", help="skip the colour matrix (identity)")
+    p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default 4)")
+    p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
+                   help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
+    p.add_argument("--dtype", default=d.dtype, choices=("float16", "float32"))
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)
+
+    a = subparsers.add_parser(
+        "process-accuracy",
+        help="check a processed slice set against a simulated capture's truth (issue 4 targets)",
+        description="Compare SLICES (from `btfscan process CAPTURE`) with CAPTURE/truth/: view-direction, "
+        "registration, height, exposure and colour errors; optionally write the table into a docs file.",
+    )
+    a.add_argument("capture", help="simulated capture folder (with truth/)")
+    a.add_argument("--slices", required=True, help="the slice set processed from it")
+    a.add_argument("--docs", default=None, help="markdown file to (re)write the accuracy table into")
+    a.add_argument("--name", default=None, help="row label (default: the capture folder's name)")
+    a.set_defaults(func=_accuracy)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from btfscan.process._pipeline import process_capture
+
+    s = dataclasses.replace(ProcessSettings(), fit_plane=not args.no_plane_fit, resample=not args.no_resample,
+                            colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
+                            dtype=args.dtype)
+    path = process_capture(args.capture, args.out, report=args.report, settings=s, progress=not args.no_progress)
+    print(path)
+    return 0
+
+
+def _accuracy(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from btfscan.process._accuracy import TARGETS, accuracy, format_table, write_docs_table
+
+    r = accuracy(args.capture, args.slices)
+    print(json.dumps(r, indent=1))
+    if args.docs:
+        name = args.name or Path(args.capture).name
+        cmd = f"btfscan process-accuracy {args.capture} --slices {args.slices} --docs {args.docs}"
+        write_docs_table(args.docs, format_table({name: r}, command=cmd))
+    failed = [k for k, lim in TARGETS.items() if not (r.get(k, float("nan")) <= lim)]
+    if failed:
+        print("above target: " + ", ".join(failed))
+    return 0

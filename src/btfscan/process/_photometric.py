@@ -1,0 +1,201 @@
+"""Stages 5–7: azimuth resampling, exposure / light non-uniformity compensation (paper Eq. 1–2)
+and colour calibration (paper §IV-C; SPEC §4.5–4.7).
+
+Compensation: the black material's intensity C_i(p, j) is read at points p of the black ring
+beyond the white border (away from the dot and the chart), divided by its known value
+B(ξ_i(p), j) (UTIA BRDF, SPEC §6 convention), and the ratio — exposure × irradiance — is fitted by
+a low-order polynomial surface per channel and evaluated in the sample area ("interpolated
+linearly", degree 1 = bilinear). K_i(x, y) = (1/3) Σ_j 1 / S_ij(x, y), which is the paper's
+K_i = (1/3) Σ_j B(ξ(i), j) / C_i(x, y, j) when B is taken at the frame's central directions;
+I_C = I_G · K (Eq. 2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from btfscan._errors import BtfscanError
+from btfscan.geometry import circular_difference
+
+
+# --------------------------------------------------------------------------------------------
+# camera response
+
+
+def linearize(img: NDArray, response: str = "srgb") -> NDArray[np.float32]:
+    """8-bit video values to linear float32 by the rig's assumed tone curve.
+
+    >>> float(linearize(np.array([255], np.uint8))[0]), round(float(linearize(np.array([128], np.uint8))[0]), 4)
+    (1.0, 0.2159)
+    """
+    lut = _lut(response)
+    return lut[np.asarray(img, dtype=np.uint8)]
+
+
+_LUTS: dict[str, NDArray] = {}
+
+
+def _lut(response: str) -> NDArray[np.float32]:
+    if response not in _LUTS:
+        s = np.arange(256, dtype=np.float64) / 255.0
+        if response == "srgb":
+            v = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
+        elif response == "gamma2.2":
+            v = s**2.2
+        elif response == "linear":
+            v = s
+        else:
+            raise BtfscanError(f"camera.response: unknown tone curve {response!r} (expected srgb, gamma2.2, linear)")
+        _LUTS[response] = v.astype(np.float32)
+    return _LUTS[response]
+
+
+# --------------------------------------------------------------------------------------------
+# black reference points
+
+
+def black_ring_points(
+    inner_mm: float,
+    outer_mm: float,
+    *,
+    exclude: list[tuple[float, float, float, float]] = (),
+    margin_mm: float = 1.0,
+    step_mm: float = 1.5,
+) -> NDArray[np.float64]:
+    """(P, 2) board points on the black ring inner < max(|x|,|y|) < outer, keeping ``margin_mm``
+    from its edges and outside every (x0, y0, x1, y1) box in ``exclude``."""
+    g = np.arange(-outer_mm + margin_mm, outer_mm - margin_mm + 1e-9, step_mm)
+    x, y = np.meshgrid(g, g)
+    x, y = x.ravel(), y.ravel()
+    cheb = np.maximum(np.abs(x), np.abs(y))
+    ok = (cheb > inner_mm + margin_mm) & (cheb < outer_mm - margin_mm)
+    for x0, y0, x1, y1 in exclude:
+        ok &= ~((x > x0 - margin_mm) & (x < x1 + margin_mm) & (y > y0 - margin_mm) & (y < y1 + margin_mm))
+    return np.column_stack([x[ok], y[ok]])
+
+
+def _design(x: NDArray, y: NDArray, degree: int, scale: float) -> NDArray:
+    x, y = np.asarray(x) / scale, np.asarray(y) / scale
+    cols = [np.ones_like(x), x, y]
+    if degree >= 1:
+        cols.append(x * y)
+    if degree >= 2:
+        cols += [x * x, y * y]
+    return np.stack(cols, axis=-1)
+
+
+def fit_surface(points_mm: NDArray, values: NDArray, *, degree: int = 1, scale: float = 30.0) -> NDArray:
+    """Least-squares surface per channel: coefficients (k, C) for values (P, C) at points (P, 2).
+
+    degree 0: plane a + bx + cy; 1: bilinear (+xy); 2: + x², y²."""
+    A = _design(points_mm[:, 0], points_mm[:, 1], degree, scale)
+    coef, *_ = np.linalg.lstsq(A, np.asarray(values, np.float64), rcond=None)
+    return coef
+
+
+def eval_surface(coef: NDArray, x: NDArray, y: NDArray, *, degree: int = 1, scale: float = 30.0) -> NDArray:
+    return _design(x, y, degree, scale) @ coef
+
+
+def compensation_factor(
+    black_points_mm: NDArray,
+    black_values: NDArray,
+    black_reference: NDArray,
+    x_mm: NDArray,
+    y_mm: NDArray,
+    *,
+    degree: int = 1,
+    label: str = "frame",
+) -> NDArray[np.float32]:
+    """K(x, y) of paper Eq. 1 on the texel grid (x_mm, y_mm).
+
+    ``black_values`` (P, 3) are the linear camera values C at the black points,
+    ``black_reference`` (P, 3) or (3,) the black material's known values B there.
+    """
+    C = np.asarray(black_values, np.float64)
+    B = np.broadcast_to(np.asarray(black_reference, np.float64), C.shape)
+    if np.median(C) <= 1e-4:
+        raise BtfscanError(f"{label}: the black reference is not visible (too dark) — frame underexposed?")
+    ratio = C / np.maximum(B, 1e-9)  # exposure × irradiance per channel
+    coef = fit_surface(black_points_mm, ratio, degree=degree)
+    S = eval_surface(coef, np.asarray(x_mm), np.asarray(y_mm), degree=degree)
+    S = np.maximum(S, 1e-6)
+    return (np.mean(1.0 / S, axis=-1)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# azimuth resampling
+
+
+def resample_azimuth(
+    images: NDArray,
+    phi: ArrayLike,
+    targets: ArrayLike,
+    *,
+    max_gap_deg: float = 20.0,
+) -> tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Resample images at measured azimuths ``phi`` (n,) onto ``targets`` (m,) by linear
+    interpolation on the circle between the two nearest bracketing measurements.
+
+    Returns (resampled (m, ...), lower index, upper index, weight of the upper) so callers can
+    apply the same interpolation to other per-frame data.
+
+    >>> imgs = np.arange(4, dtype=np.float32)[:, None] * np.ones((4, 2), np.float32)
+    >>> out, *_ = resample_azimuth(imgs, [0, 90, 180, 270], [45, 315])
+    >>> out[:, 0].tolist()
+    [0.5, 1.5]
+    """
+    phi = np.mod(np.asarray(phi, np.float64), 360.0)
+    t = np.mod(np.asarray(targets, np.float64), 360.0)
+    d = circular_difference(t[:, None], phi[None, :])  # target − measured
+    lo_d = np.where(d >= 0, d, np.inf)
+    hi_d = np.where(d <= 0, -d, np.inf)
+    lo = np.argmin(lo_d, axis=1)
+    hi = np.argmin(hi_d, axis=1)
+    a = lo_d[np.arange(len(t)), lo]
+    b = hi_d[np.arange(len(t)), hi]
+    if np.any(~np.isfinite(a + b)) or np.any(a + b > max_gap_deg):
+        bad = int(np.argmax(np.where(np.isfinite(a + b), a + b, np.inf)))
+        raise BtfscanError(f"azimuth resampling: no measured frames within {max_gap_deg}° around {t[bad]:g}°")
+    w = np.where(a + b > 0, a / np.where(a + b > 0, a + b, 1), 0.0)
+    imgs = np.asarray(images, np.float32)
+    shape = (-1,) + (1,) * (imgs.ndim - 1)
+    out = (1 - w).reshape(shape).astype(np.float32) * imgs[lo] + w.reshape(shape).astype(np.float32) * imgs[hi]
+    return out.astype(np.float32), lo, hi, w
+
+
+# --------------------------------------------------------------------------------------------
+# colour
+
+
+def fit_colour_matrix(measured: NDArray, reference: NDArray, *, weights: NDArray | None = None) -> NDArray:
+    """3×3 M minimising Σ w‖M·m − r‖² over rows m of ``measured`` (n, 3) and r of ``reference``.
+
+    Apply as ``rgb @ M.T``.
+
+    >>> M0 = np.array([[0.9, 0.1, 0], [0.05, 1.1, 0], [0, 0.2, 0.8]])
+    >>> m = np.random.default_rng(1).random((24, 3))
+    >>> np.allclose(fit_colour_matrix(m, m @ M0.T), M0)
+    True
+    """
+    m = np.asarray(measured, np.float64)
+    r = np.asarray(reference, np.float64)
+    if weights is not None:
+        sw = np.sqrt(np.asarray(weights, np.float64))[:, None]
+        m, r = m * sw, r * sw
+    X, *_ = np.linalg.lstsq(m, r, rcond=None)
+    return X.T
+
+
+def delta_e2000(rgb_a: NDArray, rgb_b: NDArray) -> NDArray[np.float64]:
+    """CIEDE2000 between linear sRGB (D65) albedos, per row."""
+    import colour
+
+    cs = colour.RGB_COLOURSPACES["sRGB"]
+
+    def lab(x):
+        xyz = colour.RGB_to_XYZ(np.clip(np.asarray(x, np.float64), 0, None), cs, apply_cctf_decoding=False)
+        return colour.XYZ_to_Lab(xyz, cs.whitepoint)
+
+    return np.asarray(colour.delta_E(lab(rgb_a), lab(rgb_b), method="CIE 2000"), np.float64)

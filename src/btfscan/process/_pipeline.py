@@ -1,0 +1,571 @@
+"""The processing pipeline: capture folder -> slice set (paper §IV-B, IV-C; SPEC §4; issue 4).
+
+Stages (each cached in ``<out>.work/`` by a hash of its inputs and settings):
+
+  calibrate   checkerboard stills/video -> camera intrinsics and distortion
+  scan        per slice: reduced-size decode -> brightness, sharpness, saturation per frame
+  select      per slice: frame choice (nominal rotation), full-resolution decode of the chosen
+              frames, border detection and pose; the rotation is then fitted to the measured
+              azimuths and the choice repeated with it (frames already measured are reused)
+  plane       height and tilt of the sample plane (PCA-compression criterion) over a subset
+  slices      per slice: registration onto the sample plane, directions, black-reference
+              compensation (Eq. 1–2), chart readings, azimuth resampling
+  colour      3×3 matrix from the chart readings, ΔE2000
+  write       the slice set (atomic), and the report
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from btfscan import __version__
+from btfscan._errors import BtfscanError
+from btfscan.geometry import SliceKind, SliceSpec, circular_difference, wrap_degrees
+from btfscan.process._cache import StageCache, file_fingerprint
+from btfscan.process._calib import CameraModel, Undistorter, calibrate_camera
+from btfscan.process._directions import (
+    light_angles,
+    light_position,
+    point_directions,
+    sample_frame_rotation,
+    view_angles,
+)
+from btfscan.process._frames import (
+    FrameScan,
+    FrameSelection,
+    RotationModel,
+    VideoInfo,
+    decode_frames,
+    fit_rotation,
+    scan_video,
+    select_frames,
+    video_info,
+)
+from btfscan.process._photometric import (
+    black_ring_points,
+    compensation_factor,
+    delta_e2000,
+    eval_surface,
+    fit_colour_matrix,
+    fit_surface,
+    linearize,
+    resample_azimuth,
+)
+from btfscan.process._register import (
+    BoardLayout,
+    SamplePlane,
+    camera_centre,
+    detect_border,
+    fit_sample_plane,
+    projection_map,
+    solve_pose,
+    texel_grid_mm,
+    warp,
+)
+
+
+@dataclass(frozen=True)
+class ProcessSettings:
+    """Every setting of the pipeline (all part of the stage cache keys)."""
+
+    scan_reduce: int = 4
+    step_deg: float = 15.0
+    window: int = 4
+    n_bright: int = 2
+    specular_offset_deg: float = 1.0
+    dark: float = 3.0
+    saturated: float = 0.5
+    rotation_rounds: int = 2
+    fit_plane: bool = True
+    plane_frames_per_slice: int = 6
+    plane_fit_size: int = 96
+    plane_pca_k: int = 3
+    plane_height_range_mm: tuple[float, float] = (0.0, 1.0)
+    black_degree: int = 1
+    black_per_point_brdf: bool = True
+    resample: bool = True
+    colour: bool = True
+    dtype: str = "float16"
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["plane_height_range_mm"] = list(self.plane_height_range_mm)
+        return d
+
+
+def _layout(board) -> BoardLayout:
+    return BoardLayout(window_mm=board.sample_size_mm, border_mm=board.border_width_mm,
+                       black_mm=board.black_width_mm, dot_xy_mm=tuple(board.dot_center_mm),
+                       dot_radius_mm=board.dot_diameter_mm / 2)
+
+
+class _Timer:
+    def __init__(self):
+        self.times: dict[str, float] = {}
+
+    def add(self, name: str, dt: float) -> None:
+        self.times[name] = self.times.get(name, 0.0) + dt
+
+
+# --------------------------------------------------------------------------------------------
+# checks of the capture against the rig
+
+
+def _check_videos(capture, infos: list[VideoInfo]) -> None:
+    rig = capture.rig
+    W, H = rig.camera.resolution
+    for entry, path, info in zip(rig.slices, capture.videos, infos):
+        if (info.width, info.height) != (W, H):
+            raise BtfscanError(f"{path}: slice {entry.name}: video is {info.width}×{info.height}, "
+                               f"rig.toml camera.resolution says {W}×{H}")
+        if abs(info.fps - rig.camera.fps) > 0.01 * rig.camera.fps:
+            raise BtfscanError(f"{path}: slice {entry.name}: video runs at {info.fps:g} fps, "
+                               f"rig.toml camera.fps says {rig.camera.fps:g}")
+        if rig.camera.codec and info.codec != rig.camera.codec:
+            raise BtfscanError(f"{path}: slice {entry.name}: video codec is {info.codec!r}, "
+                               f"rig.toml camera.codec says {rig.camera.codec!r}")
+    # extra videos in the videos folder(s) the rig does not name
+    named = {p.resolve() for p in capture.videos}
+    for folder in {p.parent for p in capture.videos}:
+        for f in sorted(folder.iterdir()):
+            if f.suffix.lower() in (".avi", ".mov", ".mp4", ".mkv") and f.resolve() not in named:
+                raise BtfscanError(f"{f}: video not listed in rig.toml [[slices]] (expected only "
+                                   f"{', '.join(sorted(p.name for p in capture.videos))}); remove it or add its slice")
+    canon = sorted(rig.canonical_index(e) for e in rig.slices)
+    if canon != list(range(8)):
+        have = {rig.canonical_index(e) for e in rig.slices}
+        missing = [i for i in range(8) if i not in have]
+        raise BtfscanError(f"{capture.root / 'rig.toml'}: [[slices]]: expected the 8 slices "
+                           f"(axial and diagonal × θi/θv pairs), missing canonical slice(s) {missing}")
+
+
+def _canonical_specs(rig) -> list[SliceSpec]:
+    lo, hi = rig.gantry.light_elevations_deg
+    clo, chi = rig.gantry.camera_elevations_deg
+    a = rig.gantry.arm_offset_deg
+    pairs = [(lo, clo), (lo, chi), (hi, clo), (hi, chi)]
+    return [SliceSpec(k, ti, tv, a) for ti, tv in pairs for k in (SliceKind.AXIAL, SliceKind.DIAGONAL)]
+
+
+# --------------------------------------------------------------------------------------------
+# calibration
+
+
+def _calibration_frames(capture):
+    rig = capture.rig
+    if rig.calibration.kind == "stills":
+        for p in capture.calibration:
+            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise BtfscanError(f"{p}: calibration image unreadable")
+            yield img
+    else:
+        info = video_info(capture.calibration[0])
+        n = info.n_frames or 300
+        idx = np.unique(np.linspace(0, n - 1, min(n, 25)).astype(int))
+        for f in decode_frames(capture.calibration[0], idx, progress=False):
+            yield cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)
+
+
+def _calibrate(capture, cache: StageCache, progress: bool) -> CameraModel:
+    rig = capture.rig
+    key = cache.key("calibrate", {"files": [file_fingerprint(p) for p in capture.calibration],
+                                  "pattern": list(rig.calibration.inner_corners), "square": rig.calibration.square_mm})
+    hit = cache.load(key)
+    if hit is not None:
+        return CameraModel.from_dict(hit[1]["camera"])
+    cam = calibrate_camera(_calibration_frames(capture), pattern=tuple(rig.calibration.inner_corners),
+                           square_mm=rig.calibration.square_mm,
+                           label=str(capture.root / rig.calibration.path), progress=progress)
+    W, H = rig.camera.resolution
+    if (cam.width, cam.height) != (W, H):
+        raise BtfscanError(f"{capture.root / rig.calibration.path}: calibration images are {cam.width}×{cam.height}, "
+                           f"rig.toml camera.resolution says {W}×{H}")
+    cache.save(key, {}, {"camera": cam.to_dict()})
+    return cam
+
+
+# --------------------------------------------------------------------------------------------
+# per-slice frame choice with measured rotation
+
+
+@dataclass
+class FrameGeometry:
+    frame: int
+    corners: np.ndarray  # (4, 2) undistorted px
+    rvec: np.ndarray
+    tvec: np.ndarray
+    phi_v_board: float
+
+
+def _measure_frames(path, frames, cam, und, layout, label, progress) -> dict[int, FrameGeometry | str]:
+    out: dict[int, FrameGeometry | str] = {}
+    if len(frames) == 0:
+        return out
+    imgs = decode_frames(path, frames, progress=progress, label=label)
+    for k, img in zip(frames, imgs):
+        g = cv2.cvtColor(und(img), cv2.COLOR_RGB2GRAY)
+        try:
+            det = detect_border(g, layout, cam.K, label=f"{label} frame {k}")
+        except BtfscanError as exc:
+            out[int(k)] = str(exc)
+            continue
+        rvec, tvec = solve_pose(det.corners, layout, cam.K)
+        C = camera_centre(rvec, tvec)
+        phi = float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)
+        out[int(k)] = FrameGeometry(int(k), det.corners, rvec, tvec, phi)
+    return out
+
+
+def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: ProcessSettings, label: str):
+    """Frames whose border was not found: replace by the nearest usable neighbour not yet chosen."""
+    frames = sel.frames.copy()
+    warnings = list(sel.warnings)
+    chosen = set(int(f) for f in frames)
+    need = []
+    for i, f in enumerate(frames):
+        g = geo.get(int(f))
+        if isinstance(g, str):
+            warnings.append(g + "; using a neighbouring frame")
+            reach = settings.window if sel.role[i] == "grid" else 2
+            cands = sorted((k for k in range(int(f) - reach, int(f) + reach + 1)
+                            if 0 <= k < scan.n_frames and k not in chosen
+                            and not isinstance(geo.get(k), str)),
+                           key=lambda k: (abs(k - int(f)), -scan.sharpness[k]))
+            if not cands:
+                raise BtfscanError(f"{g}, and no neighbouring frame within ±{reach} frames shows it either")
+            frames[i] = cands[0]
+            chosen.add(cands[0])
+            need.append(cands[0])
+    return FrameSelection(frames, sel.role, sel.target_azimuth, warnings), need
+
+
+def _select_slice(capture, entry, path, scan: FrameScan, cam, und, layout, settings, progress, label):
+    rig = capture.rig
+    sign = 1.0 if entry.camera_rotation == "ccw" else -1.0
+    rot = RotationModel(rig.gantry.start_camera_azimuth_deg, sign * 360.0 / scan.n_frames)
+    geo: dict[int, Any] = {}
+    sel = None
+    rounds = max(1, settings.rotation_rounds)
+    for _round in range(rounds + 2):
+        if _round < rounds:
+            sel = select_frames(scan, rot, step_deg=settings.step_deg, window=settings.window,
+                                n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg,
+                                dark=settings.dark, saturated=settings.saturated, label=label)
+        new = [int(f) for f in sel.frames if int(f) not in geo]
+        geo.update(_measure_frames(path, new, cam, und, layout, label, progress))
+        for _ in range(4):
+            sel, need = _replace_failed(sel, geo, scan, settings, label)
+            if not need:
+                break
+            geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress))
+        good = [g for g in geo.values() if not isinstance(g, str)]
+        if len(good) < 3:
+            raise BtfscanError(f"{label}: the border was found in only {len(good)} frames")
+        rot = fit_rotation([g.frame for g in good], [g.phi_v_board for g in good])
+        if rot.frames_per_turn > scan.n_frames * 1.02:
+            raise BtfscanError(f"{label}: the camera turns {360 * scan.n_frames / rot.frames_per_turn:.0f}° "
+                               f"during the video; expected a full turn (360°)")
+        # frames whose azimuth contradicts the fitted rotation (e.g. a misread orientation dot)
+        tol = max(5.0, 3 * abs(rot.deg_per_frame))
+        bad = 0
+        for g in good:
+            if abs(float(circular_difference(g.phi_v_board, rot.azimuth(g.frame)))) > tol:
+                geo[g.frame] = (f"{label} frame {g.frame}: measured azimuth {g.phi_v_board:.1f}° contradicts the "
+                                f"rotation fitted to the other frames ({float(rot.azimuth(g.frame)):.1f}°)")
+                bad += 1
+        if _round >= rounds - 1 and bad == 0:
+            break
+    sel, need = _replace_failed(sel, geo, scan, settings, label)
+    if need:
+        raise BtfscanError(f"{label}: could not measure frames {need} consistently")
+    return sel, rot, geo
+
+
+# --------------------------------------------------------------------------------------------
+# main entry
+
+
+def process_capture(
+    capture_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    report: str | os.PathLike | None = None,
+    settings: ProcessSettings = ProcessSettings(),
+    progress: bool = True,
+) -> Path:
+    """Process a capture folder into a slice set at ``out`` (``.zarr``); see the module docstring."""
+    from btfscan.io import create_imageset, load_capture
+
+    t_all = time.perf_counter()
+    timer = _Timer()
+    out = Path(out)
+    if not out.name.endswith(".zarr"):
+        raise BtfscanError(f"{out}: the output slice set's name must end in '.zarr'")
+    t0 = time.perf_counter()
+    capture = load_capture(capture_dir)
+    rig = capture.rig
+    chart = capture.load_chart()
+    black = capture.load_black_brdf()
+    infos = [video_info(p) for p in capture.videos]
+    _check_videos(capture, infos)
+    layout = _layout(rig.board)
+    cache = StageCache(Path(str(out) + ".work"))
+    timer.add("load", time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    cam = _calibrate(capture, cache, progress)
+    und = Undistorter(cam)
+    timer.add("calibrate", time.perf_counter() - t0)
+
+    specs = _canonical_specs(rig)
+    entries = sorted(zip(rig.slices, capture.videos), key=lambda ev: rig.canonical_index(ev[0]))
+    cam_key = cam.to_dict()
+    sdict = settings.to_dict()
+
+    # ---- scan + select per slice
+    per_slice: list[dict[str, Any]] = []
+    for entry, path in tqdm(entries, desc="slices: scan+select", disable=None if progress else True):
+        label = f"slice {entry.name} ({path.name})"
+        t0 = time.perf_counter()
+        skey = cache.key("scan", {"video": file_fingerprint(path), "reduce": settings.scan_reduce})
+        hit = cache.load(skey)
+        if hit is None:
+            scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name)
+            cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale})
+        else:
+            a, m = hit
+            scan = FrameScan(VideoInfo(**m["info"]), a["brightness"], a["sharpness"], a["saturated"], m["scale"])
+        timer.add("scan", time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        selkey = cache.key("select", {"scan": skey, "camera": cam_key, "layout": layout.to_dict(),
+                                      "settings": sdict, "rig": [rig.gantry.start_camera_azimuth_deg,
+                                                                 entry.camera_rotation]})
+        hit = cache.load(selkey)
+        if hit is None:
+            sel, rot, geo = _select_slice(capture, entry, path, scan, cam, und, layout, settings, progress, label)
+            gs = [geo[int(f)] for f in sel.frames]
+            if any(isinstance(g, str) for g in gs):  # measured in round 1 only: measure now
+                raise BtfscanError(next(g for g in gs if isinstance(g, str)))
+            arrays = {"corners": np.stack([g.corners for g in gs]), "rvec": np.stack([g.rvec for g in gs]),
+                      "tvec": np.stack([g.tvec for g in gs])}
+            cache.save(selkey, arrays, {"selection": sel.to_dict(), "rotation": rot.to_dict()})
+        else:
+            arrays, m = hit
+            sel = FrameSelection.from_dict(m["selection"])
+            rot = RotationModel(**m["rotation"])
+        timer.add("select", time.perf_counter() - t0)
+        per_slice.append({"entry": entry, "path": path, "scan": scan, "sel": sel, "rot": rot, "geo": arrays,
+                          "index": rig.canonical_index(entry), "selkey": selkey})
+
+    # ---- plane fit
+    t0 = time.perf_counter()
+    pkey = cache.key("plane", {"select": [s["selkey"] for s in per_slice], "settings": sdict})
+    hit = cache.load(pkey)
+    if not settings.fit_plane:
+        plane_fit = {"plane": SamplePlane().to_dict(), "residual": None, "residual_at_zero": None}
+    elif hit is not None:
+        plane_fit = hit[1]
+    else:
+        frames, poses = [], []
+        for s in per_slice:
+            grid = [i for i, r in enumerate(s["sel"].role) if r == "grid"]
+            pick = [grid[j] for j in np.linspace(0, len(grid) - 1, settings.plane_frames_per_slice).astype(int)]
+            imgs = decode_frames(s["path"], s["sel"].frames[pick], progress=False)
+            for i, img in zip(pick, imgs):
+                g = linearize(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), rig.camera.response)
+                c = s["geo"]["corners"][i]
+                px_per_mm = np.mean(np.hypot(*(np.roll(c, -1, 0) - c).T)) / (2 * layout.outer_half)
+                sigma = 0.5 * (rig.board.crop_size_mm / settings.plane_fit_size) * px_per_mm
+                if sigma > 0.7:
+                    g = cv2.GaussianBlur(g, (0, 0), sigma)
+                frames.append(g)
+                poses.append((s["geo"]["rvec"][i], s["geo"]["tvec"][i]))
+        fit = fit_sample_plane(frames, poses, cam.K, cam.dist, extent_mm=rig.board.crop_size_mm,
+                               size=settings.plane_fit_size, k=settings.plane_pca_k,
+                               height_range=settings.plane_height_range_mm)
+        plane_fit = {"plane": fit.plane.to_dict(), "residual": fit.residual,
+                     "residual_at_zero": fit.residual_at_zero, "evaluations": fit.evaluations}
+        cache.save(pkey, {}, plane_fit)
+    plane = SamplePlane(**plane_fit["plane"])
+    timer.add("plane", time.perf_counter() - t0)
+
+    # ---- per slice: register, directions, compensate, resample
+    board = rig.board
+    n_px = board.crop_px
+    pitch = board.crop_pitch_mm
+    x_mm, y_mm = texel_grid_mm(n_px, pitch)
+    centres = chart.patch_centers_mm(rig.chart)
+    half_chart = np.array([(chart.cols * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2,
+                           (chart.rows * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2])
+    cc = np.asarray(rig.chart.center_mm)
+    dot = np.asarray(board.dot_center_mm)
+    rdot = board.dot_diameter_mm / 2
+    excl = [(cc[0] - half_chart[0], cc[1] - half_chart[1], cc[0] + half_chart[0], cc[1] + half_chart[1]),
+            (dot[0] - rdot, dot[1] - rdot, dot[0] + rdot, dot[1] + rdot)]
+    bpts = black_ring_points(board.border_outer_mm, board.black_outer_mm, exclude=excl, margin_mm=0.8, step_mm=1.0)
+    # chart sampling: 4×4 points within the inner 50% of each patch
+    off = (np.arange(4) - 1.5) / 4 * 0.5 * rig.chart.patch_mm
+    ox, oy = np.meshgrid(off, off)
+    patch_pts = (centres[:, None, :] + np.column_stack([ox.ravel(), oy.ravel()])[None]).reshape(-1, 2)
+    R_s = sample_frame_rotation(plane)
+
+    results = []
+    for s in tqdm(per_slice, desc="slices: register+compensate", disable=None if progress else True):
+        t0 = time.perf_counter()
+        entry, spec = s["entry"], specs[s["index"]]
+        rkey = cache.key("slice", {"select": s["selkey"], "plane": plane_fit["plane"], "settings": sdict,
+                                   "black": file_fingerprint(capture.black_brdf),
+                                   "chart": file_fingerprint(capture.chart), "board": layout.to_dict(),
+                                   "crop": [n_px, pitch], "gantry": asdict(rig.gantry),
+                                   "response": rig.camera.response})
+        hit = cache.load(rkey)
+        if hit is not None:
+            results.append({**s, **hit[0], **hit[1]})
+            timer.add("register+compensate", time.perf_counter() - t0)
+            continue
+        sel = s["sel"]
+        imgs = decode_frames(s["path"], sel.frames, progress=progress, label=entry.name)
+        n = len(sel.frames)
+        crops = np.empty((n, n_px, n_px, 3), np.float32)
+        meas = np.empty((n, 4))
+        chart_vals = np.full((n, len(centres), 3), np.nan)
+        kscale = np.empty(n)
+        for i in range(n):
+            rvec, tvec = s["geo"]["rvec"][i], s["geo"]["tvec"][i]
+            raw = imgs[i]
+            lin = linearize(raw, rig.camera.response)
+            pm = projection_map(rvec, tvec, cam.K, cam.dist, size=n_px, pitch_mm=pitch, plane=plane)
+            crop = warp(lin, pm)
+            tv, pv = view_angles(rvec, tvec, plane)
+            C = camera_centre(rvec, tvec)
+            L = light_position(spec, pv, distance_mm=rig.gantry.light_distance_mm)
+            ti, pi = light_angles(L, plane)
+            meas[i] = (ti, pi, tv, pv)
+            # black reference points (board plane)
+            bp3 = np.column_stack([bpts, np.zeros(len(bpts))])
+            img_pts, _ = cv2.projectPoints(bp3, rvec, tvec, cam.K, cam.dist)
+            ip = img_pts.reshape(-1, 2).astype(np.float32)
+            vals = cv2.remap(lin, ip[:, 0:1], ip[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=(np.nan, np.nan, np.nan)).reshape(-1, 3)
+            rawv = cv2.remap(raw, ip[:, 0:1], ip[:, 1:2], cv2.INTER_NEAREST).reshape(-1, 3)
+            okp = np.all(np.isfinite(vals), axis=1) & np.all(rawv < 250, axis=1)
+            if okp.sum() < 12:
+                raise BtfscanError(f"slice {entry.name} frame {int(sel.frames[i])}: the black reference beyond "
+                                   f"the border is not visible ({int(okp.sum())} usable points)")
+            if settings.black_per_point_brdf:
+                d = point_directions(bp3[okp], C, L)
+                Bref = black.image_value(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
+            else:
+                Bref = black.image_value(ti, pi, tv, pv)
+            try:
+                K = compensation_factor(bpts[okp], vals[okp], Bref, x_mm, y_mm, degree=settings.black_degree,
+                                        label=f"slice {entry.name} frame {int(sel.frames[i])}")
+            except BtfscanError:
+                raise
+            crops[i] = crop * K[..., None]
+            kscale[i] = float(K[n_px // 2, n_px // 2])
+            # chart readings, compensated and divided by cos θi at each patch
+            pp3 = np.column_stack([patch_pts, np.zeros(len(patch_pts))])
+            ipc, _ = cv2.projectPoints(pp3, rvec, tvec, cam.K, cam.dist)
+            ipc = ipc.reshape(-1, 2).astype(np.float32)
+            cv_ = cv2.remap(lin, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_LINEAR).reshape(len(centres), -1, 3)
+            cr = cv2.remap(raw, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_NEAREST).reshape(len(centres), -1, 3)
+            ratio = np.asarray(compensation_factor(bpts[okp], vals[okp], Bref, centres[:, 0], centres[:, 1],
+                                                   degree=settings.black_degree), np.float64)
+            cos_t = (L[2] - 0.0) / np.linalg.norm(L[None, :] - np.column_stack([centres, np.zeros(len(centres))]),
+                                                  axis=1)
+            pv_ = cv_.mean(axis=1) * ratio[:, None] / cos_t[:, None]
+            sat = np.any(cr >= 250, axis=(1, 2)) | np.any(cr <= 2, axis=(1, 2))
+            pv_[sat] = np.nan
+            chart_vals[i] = pv_
+        # resampling onto the uniform azimuth grid (grid frames only; others keep their azimuth)
+        order = np.argsort(meas[:, 3])
+        images = crops
+        directions = meas.copy()
+        if settings.resample:
+            grid = np.array([i for i, r in enumerate(sel.role) if r == "grid"])
+            start = rig.gantry.start_camera_azimuth_deg
+            targets = wrap_degrees(start + np.asarray(sel.target_azimuth)[grid])
+            res, lo, hi, w = resample_azimuth(crops, meas[:, 3], targets, max_gap_deg=3 * settings.step_deg)
+            images = crops.copy()
+            images[grid] = res
+            tv_i = (1 - w) * meas[lo, 2] + w * meas[hi, 2]
+            for j, gi in enumerate(grid):
+                L = light_position(spec, targets[j], distance_mm=rig.gantry.light_distance_mm)
+                ti, pi = light_angles(L, plane)
+                directions[gi] = (ti, pi, tv_i[j], targets[j])
+        order = np.argsort(directions[:, 3], kind="stable")
+        r = {"images": images[order].astype(np.float16), "directions": directions[order],
+             "measured": meas[order], "frames": sel.frames[order], "chart": chart_vals[order],
+             "kscale": kscale[order], "rvec": np.asarray(s["geo"]["rvec"])[order],
+             "tvec": np.asarray(s["geo"]["tvec"])[order]}
+        meta = {"roles": [sel.role[i] for i in order], "warnings": sel.warnings,
+                "rotation": s["rot"].to_dict()}
+        cache.save(rkey, r, meta)
+        results.append({**s, **r, **meta})
+        timer.add("register+compensate", time.perf_counter() - t0)
+
+    # ---- colour
+    t0 = time.perf_counter()
+    M = np.eye(3)
+    de_before = de_after = None
+    ref = chart.rgb
+    allv = np.concatenate([r["chart"][[i for i, ro in enumerate(r["roles"]) if ro == "grid"]] for r in results])
+    mean_meas = np.nanmedian(allv, axis=0)  # (24, 3)
+    okc = np.all(np.isfinite(mean_meas), axis=1)
+    if okc.sum() < 6:
+        raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} patches "
+                           "unsaturated in the frames); expected it on the black ring at chart.center_mm")
+    if settings.colour:
+        M = fit_colour_matrix(mean_meas[okc], ref[okc])
+    de_before = delta_e2000(mean_meas[okc], ref[okc])
+    de_after = delta_e2000(mean_meas[okc] @ M.T, ref[okc])
+    timer.add("colour", time.perf_counter() - t0)
+
+    # ---- write
+    t0 = time.perf_counter()
+    images_all = []
+    dirs = np.concatenate([r["directions"] for r in results])
+    sidx = np.concatenate([np.full(len(r["directions"]), r["index"]) for r in results])
+    prov = {"capture": str(capture.root), "process_settings": sdict,
+            "camera": cam.to_dict(), "plane": plane_fit, "colour_matrix": M.tolist(),
+            "delta_e2000_mean": float(np.mean(de_after)), "delta_e2000_before_mean": float(np.mean(de_before)),
+            "rotation": {r["entry"].name: r["rotation"] for r in results},
+            "warnings": [w for r in results for w in r["warnings"]], "stage_times_s": timer.times}
+    with create_imageset(out, directions=dirs, height=n_px, width=n_px, kind="slices", sampling="slices",
+                         dtype=settings.dtype, pixel_pitch_mm=pitch, provenance=prov, slice_index=sidx,
+                         slices=specs) as w:
+        start = 0
+        for r in results:
+            img = np.asarray(r["images"], np.float32) @ M.T.astype(np.float32)
+            w.write(start, np.clip(img, 0, None))
+            start += len(img)
+        w.add_array("frame_index", np.concatenate([r["frames"] for r in results]).astype(np.int32))
+        w.add_array("measured_directions", np.concatenate([r["measured"] for r in results]))
+        w.add_array("exposure_factor", np.concatenate([r["kscale"] for r in results]))
+        w.add_array("rvec", np.concatenate([r["rvec"] for r in results]))
+        w.add_array("tvec", np.concatenate([r["tvec"] for r in results]))
+        timer.add("write", time.perf_counter() - t0)
+        timer.times["total"] = time.perf_counter() - t_all
+        w.update_attrs(provenance={**prov, "tool": "btfscan", "tool_version": __version__,
+                                   "stage_times_s": timer.times})
+    if report is not None:
+        from btfscan.process._report import write_report
+
+        t0 = time.perf_counter()
+        write_report(report, capture=capture, results=results, camera=cam, plane_fit=plane_fit, colour_matrix=M,
+                     chart_measured=mean_meas, chart_reference=ref, delta_e_before=de_before,
+                     delta_e_after=de_after, times=timer.times, layout=layout, undistorter=und)
+        timer.add("report", time.perf_counter() - t0)
+    return w.path

@@ -1,0 +1,439 @@
+"""Stage 3: registration (paper §IV-C "Frame Filtering and Registration"; SPEC §4.3).
+
+1. The white border's outer edge is found (Otsu threshold + the largest convex quadrilateral
+   for a coarse estimate), each side is located by :func:`cv2.HoughLines` on Canny edges in a band
+   around it, and refined to sub-pixel precision by fitting a line to the 50 % crossings of
+   intensity profiles across the edge; adjacent lines intersect in the four corners.
+2. The white dot fixes which corner is which (orientation), the corners give the camera pose
+   (:func:`cv2.solvePnP`, planar IPPE) relative to the border plane.
+3. The sample plane lies ``height`` mm below the border plane and is tilted by (a, b):
+   z = −height + a·x + b·y. Each output texel is projected through the pose and the lens model
+   into the raw frame and sampled there (one interpolation, distortion included).
+4. Height and tilt are fitted by minimising the PCA residual energy of the registered stack
+   (Vávra & Filip, ACCV 2012): aligned stacks compress into fewer principal components.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage, optimize
+
+from btfscan._errors import BtfscanError
+
+
+_DEBUG = False
+
+
+@dataclass(frozen=True)
+class BoardLayout:
+    """Geometry of the board around the sample, in mm in the sample frame (SPEC §2).
+
+    The sample window (inner edge of the white border) is a square of side ``window_mm``
+    centred at the origin; the white border extends ``border_mm`` beyond it; the black
+    reference material fills the ring of width ``black_mm`` beyond the border; the white dot
+    (radius ``dot_radius_mm``) lies at ``dot_xy_mm`` (on the black material; it marks the top side).
+    """
+
+    window_mm: float = 30.0
+    border_mm: float = 4.0
+    black_mm: float = 10.0
+    dot_xy_mm: tuple[float, float] = (0.0, 22.0)
+    dot_radius_mm: float = 1.5
+
+    @property
+    def outer_half(self) -> float:
+        return self.window_mm / 2 + self.border_mm
+
+    def outer_corners(self) -> NDArray[np.float64]:
+        """Border's outer corners (4, 3): top-left, top-right, bottom-right, bottom-left (z = 0)."""
+        o = self.outer_half
+        return np.array([[-o, o, 0.0], [o, o, 0.0], [o, -o, 0.0], [-o, -o, 0.0]])
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["dot_xy_mm"] = list(self.dot_xy_mm)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BoardLayout":
+        return cls(float(d["window_mm"]), float(d["border_mm"]), float(d["black_mm"]),
+                   tuple(float(v) for v in d["dot_xy_mm"]), float(d["dot_radius_mm"]))
+
+
+@dataclass
+class BorderDetection:
+    corners: NDArray[np.float64]  # (4, 2) image px of the layout's outer corners (TL, TR, BR, BL)
+    lines: NDArray[np.float64]  # (4, 3) normalised lines a·x + b·y + c = 0 (top, right, bottom, left)
+    rotation: int  # quarter turns applied to the clockwise corner order to match the dot
+    dot_contrast: float
+
+
+def texel_grid_mm(size: int | tuple[int, int], pitch_mm: float, origin_mm=(0.0, 0.0)):
+    """x, y (H, W) of texel centres: x = x0 + (c+0.5−W/2)·p, y = y0 + (H/2−r−0.5)·p (row 0 at max y)."""
+    h, w = (size, size) if np.isscalar(size) else size
+    c = np.arange(w)
+    r = np.arange(h)
+    x = origin_mm[0] + (c + 0.5 - w / 2) * pitch_mm
+    y = origin_mm[1] + (h / 2 - r - 0.5) * pitch_mm
+    return np.meshgrid(x, y)
+
+
+def _clockwise(pts: NDArray) -> NDArray:
+    """Order 4 image points clockwise on screen (y down), starting with the top-left-most."""
+    c = pts.mean(axis=0)
+    ang = np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0])  # screen angle, clockwise with y down
+    order = np.argsort(ang)
+    p = pts[order]
+    start = int(np.argmin(p[:, 0] + p[:, 1]))
+    return np.roll(p, -start, axis=0)
+
+
+def _coarse_quad(gray: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+    """The largest convex bright quadrilateral not touching the frame edge, over a few thresholds."""
+    blur = cv2.GaussianBlur(gray, (5, 5), 0)
+    otsu, _ = cv2.threshold(blur, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    hi = float(np.percentile(blur, 99.5))
+    h, w = gray.shape
+    best, best_area = None, 0.0
+    min_area = 0.005 * h * w
+    for level in np.unique(np.round([otsu, (otsu + hi) / 2, 0.25 * otsu + 0.75 * hi])):
+        bw = (blur > level).astype(np.uint8) * 255
+        bw = cv2.morphologyEx(bw, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        contours, _ = cv2.findContours(bw, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        for cnt in contours:
+            area = cv2.contourArea(cnt)
+            if area < max(min_area, best_area):
+                continue
+            x, y, bw_, bh_ = cv2.boundingRect(cnt)
+            if x <= 1 or y <= 1 or x + bw_ >= w - 1 or y + bh_ >= h - 1:
+                continue
+            hull = cv2.convexHull(cnt)
+            approx = cv2.approxPolyDP(hull, 0.03 * cv2.arcLength(hull, True), True)
+            if len(approx) != 4:
+                continue
+            # a filled quadrilateral: the bright region covers most of its hull
+            if area < 0.8 * cv2.contourArea(hull):
+                continue
+            best, best_area = approx.reshape(4, 2).astype(np.float64), area
+    return best
+
+
+def _line_through(p: NDArray, q: NDArray) -> NDArray:
+    d = q - p
+    n = np.array([-d[1], d[0]]) / np.hypot(*d)
+    return np.array([n[0], n[1], -n @ p])
+
+
+def _intersect(l1: NDArray, l2: NDArray) -> NDArray:
+    x = np.cross(l1, l2)
+    return x[:2] / x[2]
+
+
+def _hough_side(edges: NDArray, p: NDArray, q: NDArray, band: float) -> NDArray:
+    """The strongest Hough line near segment p–q (normalised line), or the segment's own line.
+
+    The transform runs on the edge pixels of a band around the segment, cropped to the band's
+    bounding box, over ±3° of the segment's normal angle.
+    """
+    h, w = edges.shape
+    pad = int(np.ceil(band)) + 2
+    x0 = max(0, int(min(p[0], q[0])) - pad)
+    y0 = max(0, int(min(p[1], q[1])) - pad)
+    x1 = min(w, int(max(p[0], q[0])) + pad + 1)
+    y1 = min(h, int(max(p[1], q[1])) + pad + 1)
+    sub = edges[y0:y1, x0:x1]
+    mask = np.zeros_like(sub)
+    off = np.array([x0, y0], float)
+    cv2.line(mask, tuple(int(v) for v in np.rint(p - off)), tuple(int(v) for v in np.rint(q - off)), 255,
+             thickness=int(2 * band + 1))
+    e = cv2.bitwise_and(sub, mask)
+    seg = _line_through(p, q)
+    length = float(np.hypot(*(q - p)))
+    theta0 = float(np.arctan2(seg[1], seg[0]))
+    # HoughLines uses theta in [0, pi) with rho signed
+    if theta0 < 0:
+        theta0 += np.pi
+    if theta0 >= np.pi:
+        theta0 -= np.pi
+    span = np.radians(3.0)
+    lo_t, hi_t = theta0 - span, theta0 + span
+    mid = (p + q) / 2
+    best, best_d = seg, np.inf
+    for a, b in ((max(lo_t, 0.0), min(hi_t, np.pi)), (lo_t + np.pi, np.pi) if lo_t < 0 else (None, None),
+                 (0.0, hi_t - np.pi) if hi_t > np.pi else (None, None)):
+        if a is None or b <= a:
+            continue
+        lines = cv2.HoughLines(e, 0.5, np.pi / 1440, max(8, int(0.3 * length)), min_theta=a, max_theta=b)
+        if lines is None or not len(lines):
+            continue
+        # of the strong lines (the outer and the inner edge of the border may both be there),
+        # the one nearest the coarse outline, which follows the outer edge
+        for rho, theta in lines[:12, 0, :]:
+            n = np.array([np.cos(theta), np.sin(theta)])
+            cand = np.array([n[0], n[1], -rho - n @ off])  # back to full-frame coordinates
+            d = abs(cand[:2] @ mid + cand[2])
+            if d < best_d:
+                best, best_d = cand, d
+    if best_d > band:
+        return seg
+    return best
+
+
+def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, inside: NDArray, *,
+                   half: float = 6.0, n_samples: int = 120) -> NDArray:
+    """Refine a line by the falling (bright inside -> dark outside) 50 % crossings of intensity
+    profiles across it."""
+    n = line[:2].copy()
+    if n @ (np.asarray(inside) - p) > 0:
+        n = -n
+        line = -line
+    # project segment ends onto the line
+    p0 = p - (n @ p + line[2]) * n
+    q0 = q - (n @ q + line[2]) * n
+    t = np.linspace(0.12, 0.88, n_samples)
+    base = p0[None, :] + t[:, None] * (q0 - p0)[None, :]
+    s = np.arange(-half, half + 1e-9, 0.25)
+    pts = base[:, None, :] + s[None, :, None] * n[None, None, :]
+    prof = ndimage.map_coordinates(gray_f, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1,
+                                   mode="nearest").reshape(pts.shape[:2])
+    lo = np.percentile(prof, 10, axis=1, keepdims=True)
+    hi = np.percentile(prof, 90, axis=1, keepdims=True)
+    good = (hi - lo)[:, 0] > 10.0
+    mid = (lo + hi) / 2
+    # n points outwards (away from ``inside``): the outer edge falls from white to black along +n
+    sgn = prof - mid
+    cross = (sgn[:, :-1] > 0) & (sgn[:, 1:] <= 0)
+    centre = len(s) // 2
+    idx = np.where(cross, np.abs(np.arange(len(s) - 1) - centre)[None, :], 10**6)
+    k = np.argmin(idx, axis=1)
+    ok = good & (idx[np.arange(len(k)), k] < 10**6)
+    if ok.sum() < 10:
+        return line
+    a = sgn[np.arange(len(k)), k]
+    b = sgn[np.arange(len(k)), k + 1]
+    frac = a / np.where(a - b == 0, 1, a - b)
+    off = s[k] + frac * 0.25
+    edge_pts = base + off[:, None] * n[None, :]
+    edge_pts, off = edge_pts[ok], off[ok]
+    # robust TLS fit
+    keep = np.ones(len(edge_pts), bool)
+    for _ in range(2):
+        e = edge_pts[keep]
+        c = e.mean(axis=0)
+        d0 = e - c
+        _, vecs = np.linalg.eigh(d0.T @ d0)
+        nn = vecs[:, 0]  # normal: the direction of least spread
+        dist = (edge_pts - c) @ nn
+        keep = np.abs(dist) < max(3 * 1.4826 * np.median(np.abs(dist[keep])), 0.3)
+        if keep.sum() < 10:
+            break
+    return np.array([nn[0], nn[1], -nn @ c])
+
+
+def detect_border(
+    gray: NDArray[np.uint8],
+    layout: BoardLayout,
+    K: NDArray[np.float64],
+    *,
+    label: str = "frame",
+    response: str | None = "srgb",
+) -> BorderDetection:
+    """Find the border's outer corners in an undistorted 8-bit gray frame and orient them by the dot.
+
+    ``response`` (the camera's tone curve) linearises the intensity profiles, so the sub-pixel
+    50 % crossings are unbiased for a blurred edge."""
+    quad = _coarse_quad(gray)
+    if quad is None:
+        raise BtfscanError(f"{label}: the white border could not be found (no bright quadrilateral)")
+    quad = _clockwise(quad)
+    side = np.min(np.hypot(*(np.roll(quad, -1, axis=0) - quad).T))
+    if side < 20:
+        raise BtfscanError(f"{label}: the white border could not be found (quadrilateral of {side:.0f} px)")
+    blur = cv2.GaussianBlur(gray, (3, 3), 0)
+    edges = cv2.Canny(blur, 40, 120)
+    band = max(3.0, 0.015 * side)
+    if response:
+        from btfscan.process._photometric import linearize
+
+        g = linearize(gray, response) * 255.0
+    else:
+        g = gray.astype(np.float32)
+    lines = []
+    for i in range(4):
+        p, q = quad[i], quad[(i + 1) % 4]
+        ln = _hough_side(edges, p, q, band)
+        ln = _subpixel_side(g, ln, p, q, quad.mean(axis=0), half=band + 2.0)
+        lines.append(ln)
+    lines = np.array(lines)
+    corners = np.array([_intersect(lines[i - 1], lines[i]) for i in range(4)])
+    if not np.all(np.isfinite(corners)):
+        raise BtfscanError(f"{label}: the border lines do not intersect in four corners")
+    # orientation by the dot: try the four cyclic assignments
+    obj = layout.outer_corners()[:, :2]
+    scores = []
+    gf = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    for r in range(4):
+        img = np.roll(corners, -r, axis=0)
+        H = cv2.getPerspectiveTransform(obj.astype(np.float32), img.astype(np.float32))
+        d = np.array(layout.dot_xy_mm)
+        rad = layout.dot_radius_mm
+        ring = np.array([[d[0] + rr * rad * np.cos(a), d[1] + rr * rad * np.sin(a)]
+                         for rr in (1.6, 2.2) for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)])
+        cheb = np.max(np.abs(ring), axis=1)
+        dcheb = float(np.max(np.abs(d)))
+        ring = ring[(cheb > max(layout.outer_half + 0.4, dcheb - 0.5 * rad))
+                    & (cheb < layout.outer_half + layout.black_mm - 0.4)]
+        inner = np.array([[d[0] + 0.4 * rad * np.cos(a), d[1] + 0.4 * rad * np.sin(a)]
+                          for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)] + [d.tolist()])
+        pts = cv2.perspectiveTransform(np.vstack([inner, ring])[None].astype(np.float64), H)[0]
+        v = ndimage.map_coordinates(gf, [pts[:, 1], pts[:, 0]], order=1, mode="nearest")
+        scores.append(np.nanmean(v[: len(inner)]) - np.nanmean(v[len(inner):]))
+    scores = np.nan_to_num(np.array(scores), nan=-1e9)
+    if _DEBUG:
+        print("dot scores", scores)
+    r = int(np.argmax(scores))
+    srt = np.sort(scores)
+    if srt[-1] < 15.0:
+        raise BtfscanError(f"{label}: the orientation dot was not found next to the border (contrast {srt[-1]:.0f})")
+    if srt[-2] > 0.5 * srt[-1]:
+        raise BtfscanError(f"{label}: the orientation is ambiguous (two sides look like the dot: "
+                           f"contrast {srt[-1]:.0f} and {srt[-2]:.0f})")
+    corners = np.roll(corners, -r, axis=0)
+    lines = np.roll(lines, -r, axis=0)
+    return BorderDetection(corners, lines, r, float(srt[-1] - srt[-2]))
+
+
+# --------------------------------------------------------------------------------------------
+# pose, directions
+
+
+def solve_pose(corners_px: NDArray, layout: BoardLayout, K: NDArray) -> tuple[NDArray, NDArray]:
+    """Camera pose (rvec, tvec) from the undistorted outer corners (planar IPPE + LM refinement)."""
+    obj = layout.outer_corners().astype(np.float64)
+    img = np.asarray(corners_px, np.float64).reshape(-1, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise BtfscanError("solvePnP failed for the border corners")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    return rvec.ravel(), tvec.ravel()
+
+
+def camera_centre(rvec: NDArray, tvec: NDArray) -> NDArray:
+    """Camera centre in the sample frame (mm)."""
+    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64))
+    return -R.T @ np.asarray(tvec, np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# warping onto the sample plane
+
+
+@dataclass(frozen=True)
+class SamplePlane:
+    """z = −height_mm + tilt_x·x + tilt_y·y in the sample frame (mm)."""
+
+    height_mm: float = 0.0
+    tilt_x: float = 0.0
+    tilt_y: float = 0.0
+
+    def z(self, x, y):
+        return -self.height_mm + self.tilt_x * x + self.tilt_y * y
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def projection_map(rvec, tvec, K, dist, *, size, pitch_mm, origin_mm=(0.0, 0.0), plane=SamplePlane()):
+    """Raw-frame pixel coordinates (H, W, 2) float32 of each output texel on the sample plane."""
+    x, y = texel_grid_mm(size, pitch_mm, origin_mm)
+    pts = np.stack([x, y, plane.z(x, y)], axis=-1).reshape(-1, 3)
+    img, _ = cv2.projectPoints(pts, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), K,
+                               None if dist is None else np.asarray(dist, np.float64))
+    return img.reshape(x.shape + (2,)).astype(np.float32)
+
+
+def warp(image: NDArray, pmap: NDArray, *, interpolation: int = cv2.INTER_LINEAR) -> NDArray:
+    """Sample ``image`` at ``pmap`` (from :func:`projection_map`)."""
+    return cv2.remap(image, pmap[..., 0], pmap[..., 1], interpolation, borderMode=cv2.BORDER_REFLECT)
+
+
+def pca_residual(stack: NDArray, k: int) -> float:
+    """Fraction of the energy of the normalised stack (n, P) not captured by ``k`` components.
+
+    >>> rng = np.random.default_rng(0); b = rng.random((2, 50))
+    >>> round(pca_residual(rng.random((8, 2)) @ b, 2), 6)
+    0.0
+    """
+    X = np.asarray(stack, np.float64)
+    X = X - X.mean(axis=1, keepdims=True)
+    X /= np.linalg.norm(X, axis=1, keepdims=True) + 1e-12
+    G = X @ X.T
+    ev = np.sort(np.linalg.eigvalsh(G))[::-1]
+    ev = np.clip(ev, 0, None)
+    return float(ev[k:].sum() / max(ev.sum(), 1e-12))
+
+
+@dataclass
+class PlaneFit:
+    plane: SamplePlane
+    residual: float
+    residual_at_zero: float
+    evaluations: int
+
+
+def fit_sample_plane(
+    frames: list[NDArray],
+    poses: list[tuple[NDArray, NDArray]],
+    K: NDArray,
+    dist: NDArray | None,
+    *,
+    extent_mm: float,
+    size: int = 96,
+    k: int = 3,
+    height_range: tuple[float, float] = (0.0, 1.0),
+    tilt_max: float = 0.05,
+    x0: SamplePlane | None = None,
+) -> PlaneFit:
+    """Fit height and tilt of the sample plane by the PCA-compression criterion (ACCV 2012).
+
+    ``frames`` are gray float32 raw frames (already low-pass filtered by the caller if the fit's
+    pitch ``extent_mm/size`` is much coarser than the frames' pixels); ``poses`` their (rvec, tvec).
+    A grid search over the height at zero tilt is followed by Nelder–Mead over (height, tilt_x, tilt_y).
+    """
+    pitch = extent_mm / size
+    x, y = texel_grid_mm(size, pitch)
+    Rs = [cv2.Rodrigues(np.asarray(r, np.float64))[0] for r, _ in poses]
+    ts = [np.asarray(t, np.float64) for _, t in poses]
+    dist_arr = None if dist is None else np.asarray(dist, np.float64)
+    n_eval = [0]
+
+    def stack_for(p: NDArray) -> NDArray:
+        z = -p[0] + p[1] * x + p[2] * y
+        pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+        out = np.empty((len(frames), size * size), np.float32)
+        for i, (f, R, t) in enumerate(zip(frames, Rs, ts)):
+            img, _ = cv2.projectPoints(pts, cv2.Rodrigues(R)[0], t, K, dist_arr)
+            m = img.reshape(size, size, 2).astype(np.float32)
+            out[i] = cv2.remap(f, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel()
+        return out
+
+    def cost(p: NDArray) -> float:
+        n_eval[0] += 1
+        if abs(p[1]) > tilt_max or abs(p[2]) > tilt_max:
+            return 1.0 + abs(p[1]) + abs(p[2])
+        return pca_residual(stack_for(p), k)
+
+    start = x0 or SamplePlane()
+    hs = np.arange(height_range[0], height_range[1] + 1e-9, max(pitch / 4, 0.01))
+    costs = [cost(np.array([h, start.tilt_x, start.tilt_y])) for h in hs]
+    h0 = float(hs[int(np.argmin(costs))])
+    res0 = cost(np.array([0.0, 0.0, 0.0]))
+    simplex = np.array([[h0, 0, 0], [h0 + pitch / 3, 0, 0], [h0, 0.004, 0], [h0, 0, 0.004]], float)
+    r = optimize.minimize(cost, simplex[0], method="Nelder-Mead",
+                          options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxiter": 200})
+    p = r.x
+    return PlaneFit(SamplePlane(float(p[0]), float(p[1]), float(p[2])), float(r.fun), res0, n_eval[0])

@@ -1,0 +1,205 @@
+"""Streaming reconstruction of a slice-set store into a BTF store through Dask.
+
+The method is prepared once from the directions; the texels are cut into
+``block`` × ``block`` tiles, one task each: read that tile of all S sample
+images, map it to the 6561 targets (a linear method in row groups of 729
+targets, so a task holds at most ~(S + 729)·block²·3 floats) and write it into
+the output store, whose chunks are aligned with the tiles (no two tasks touch a
+chunk). Tasks return the method's per-texel maps, if any, which are assembled
+and stored as extra arrays at the end. Memory is bounded by the block size,
+not by the number of texels.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from btfscan._errors import BtfscanError
+from btfscan.geometry import btf_directions
+from btfscan.io import create_imageset, open_imageset
+from btfscan.reconstruct._registry import LinearPrepared, Prepared, prepare
+
+#: Output chunk length along the image axis (one view direction's 81 lights).
+IMAGE_CHUNK = 81
+#: Targets per GEMM row group in a task (9 image chunks).
+ROW_GROUP = 729
+
+
+def to_float16(y: np.ndarray) -> np.ndarray:
+    """float32 -> float16 (round to nearest even, as numpy), via OpenCV's SIMD conversion
+    (about 4× faster than ``astype`` here); falls back to numpy."""
+    try:
+        import cv2
+
+        flat = np.ascontiguousarray(y, dtype=np.float32).reshape(y.shape[0], -1)
+        if flat.shape[1] >= 2**31 // 4:
+            raise ValueError("row too long for OpenCV")
+        out = cv2.multiply(flat, 1.0, dtype=cv2.CV_16F)
+        return np.asarray(out).view(np.float16).reshape(y.shape)
+    except Exception:  # pragma: no cover - OpenCV missing or too old
+        return y.astype(np.float16)
+
+
+def _cast(y: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    return to_float16(y) if dtype == np.float16 else y.astype(dtype, copy=False)
+
+
+def _run_block(
+    src_images: str, dst_images: str, r0: int, r1: int, c0: int, c1: int, prepared: Prepared
+) -> tuple[int, int, dict[str, np.ndarray]]:
+    import zarr
+
+    src = zarr.open_array(src_images, mode="r")
+    x = np.ascontiguousarray(src[:, r0:r1, c0:c1, :], dtype=np.float32)
+    dst = zarr.open_array(dst_images, mode="r+")
+    if isinstance(prepared, LinearPrepared):
+        buf = np.empty((min(ROW_GROUP, prepared.n_targets),) + x.shape[1:], dtype=np.float32)
+        for t0 in range(0, prepared.n_targets, ROW_GROUP):
+            t1 = min(t0 + ROW_GROUP, prepared.n_targets)
+            y = prepared.apply_rows(x, t0, t1, out=buf[: t1 - t0])
+            dst[t0:t1, r0:r1, c0:c1, :] = _cast(y, dst.dtype)
+    else:
+        y = prepared.apply(x)
+        if y.shape != (prepared.n_targets,) + x.shape[1:]:
+            raise BtfscanError(f"method returned a block of shape {y.shape}, expected {(prepared.n_targets,) + x.shape[1:]}")
+        dst[:, r0:r1, c0:c1, :] = _cast(y, dst.dtype)
+    maps = {k: np.asarray(v, dtype=np.float32) for k, v in (prepared.maps(x) or {}).items()}
+    return r0, c0, maps
+
+
+def _tiles(h: int, w: int, b: int) -> list[tuple[int, int, int, int]]:
+    return [(r0, min(r0 + b, h), c0, min(c0 + b, w)) for r0 in range(0, h, b) for c0 in range(0, w, b)]
+
+
+def _bar(total: int, progress: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="reconstruct", unit="block", disable=None if progress else True)
+
+
+def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers: int | None) -> list:
+    import dask
+    from dask.callbacks import Callback
+    from threadpoolctl import threadpool_limits
+
+    prefix = f"btfblock-{uuid.uuid4().hex[:8]}"
+    p = dask.delayed(prepared, name=f"prepared-{prefix}")
+    tasks = [
+        dask.delayed(_run_block, pure=False)(*a, p, dask_key_name=f"{prefix}-{i}") for i, a in enumerate(args_list)
+    ]
+    n_workers = 1 if scheduler == "synchronous" else (workers or os.cpu_count() or 1)
+    with _bar(len(tasks), progress) as bar:
+
+        class _Progress(Callback):
+            def _posttask(self, key, result, dsk, state, id):
+                if isinstance(key, str) and key.startswith(prefix):
+                    bar.update(1)
+
+        # one BLAS thread per task: the tasks themselves run in parallel
+        with threadpool_limits(limits=1 if n_workers > 1 else None), _Progress():
+            return list(dask.compute(*tasks, scheduler=scheduler, num_workers=n_workers))
+
+
+def _execute_distributed(args_list, prepared, progress: bool, scheduler: Any) -> list:
+    from distributed import Client, as_completed
+
+    own = not isinstance(scheduler, Client)
+    try:
+        client = Client(scheduler, set_as_default=False) if own else scheduler
+    except OSError as exc:
+        raise BtfscanError(f"cannot connect to the dask scheduler at {scheduler!r}: {exc}") from None
+    try:
+        pf = client.scatter(prepared, broadcast=True)
+        futures = [client.submit(_run_block, *a, pf, pure=False) for a in args_list]
+        with client.as_current(), _bar(len(futures), progress) as bar:
+            for _ in as_completed(futures):
+                bar.update(1)
+        return client.gather(futures)
+    finally:
+        if own:
+            client.close()
+
+
+def reconstruct(
+    slice_set_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    method: str = "additive",
+    extrapolation: str = "linear",
+    cosine: bool = False,
+    scheduler: Any = None,
+    block: int = 64,
+    progress: bool = True,
+    dtype: str = "float16",
+    workers: int | None = None,
+    **options: Any,
+) -> Path:
+    """Reconstruct the 81×81 BTF of a slice-set store into ``out_path`` (kind "btf", sampling "utia81").
+
+    ``scheduler``: None or "threads" (local threads, ``workers`` of them, default
+    one per core), "synchronous", a dask.distributed scheduler address (e.g.
+    ``tcp://host:8786``) or a ``distributed.Client``; the workers must see both
+    paths. ``block``: texels per tile side (and the output chunk size).
+    ``options`` go to the method (e.g. ``passes="mean"``).
+    """
+    src = open_imageset(slice_set_path, kind="slices")
+    b = int(block)
+    if b < 1:
+        raise BtfscanError(f"block must be a positive number of texels, got {block}")
+    targets = btf_directions()
+    prepared = prepare(
+        method,
+        slice_directions=src.directions,
+        slice_index=src.slice_index,
+        slices=src.slices,
+        target_directions=targets,
+        extrapolation=extrapolation,
+        cosine=cosine,
+        **options,
+    )
+    h, w = src.height, src.width
+    provenance = {
+        "source": str(src.path),
+        "method": method,
+        "extrapolation": extrapolation,
+        "cosine": bool(cosine),
+        "options": {k: v if isinstance(v, (int, float, str, bool)) else repr(v) for k, v in options.items()},
+        "slice_set": src.provenance,
+    }
+    writer = create_imageset(
+        out_path,
+        directions=targets,
+        height=h,
+        width=w,
+        kind="btf",
+        sampling="utia81",
+        dtype=dtype,
+        pixel_pitch_mm=src.pixel_pitch_mm,
+        provenance=provenance,
+        chunks=(IMAGE_CHUNK, min(b, h), min(b, w), 3),
+    )
+    with writer:
+        args_list = [
+            (str(src.path / "images"), str(writer.partial_path / "images"), r0, r1, c0, c1)
+            for r0, r1, c0, c1 in _tiles(h, w, b)
+        ]
+        if scheduler is None or scheduler in ("threads", "synchronous"):
+            results = _execute_local(args_list, prepared, progress, scheduler or "threads", workers)
+        else:
+            results = _execute_distributed(args_list, prepared, progress, scheduler)
+        full: dict[str, np.ndarray] = {}
+        for r0, c0, maps in results:
+            for name, m in maps.items():
+                if name not in full:
+                    full[name] = np.zeros((h, w) + m.shape[2:], dtype=np.float32)
+                full[name][r0 : r0 + m.shape[0], c0 : c0 + m.shape[1]] = m
+        for name, m in full.items():
+            writer.add_array(name, m)
+        if full:
+            writer.update_attrs(maps=sorted(full))
+    return writer.path

@@ -1,0 +1,423 @@
+"""The virtual gantry: ``btfscan simulate`` writes a capture folder (issue 3; SPEC §3, paper §IV-A/B).
+
+>>> s = GantrySettings(seconds_per_slice=2, fps=10)
+>>> s.frames_per_slice
+20
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+import os
+import shutil
+import time
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import av
+import cv2
+import numpy as np
+import tomli_w
+from tqdm import tqdm
+
+from btfscan import __version__
+from btfscan._errors import BtfscanError
+from btfscan.io._capture import (
+    Calibration,
+    Camera,
+    Gantry,
+    Rig,
+    default_chart_path,
+    default_rig,
+    save_rig,
+    write_truth_frames,
+)
+from btfscan.io._utia_brdf import black_reference_brdf, write_utia_brdf
+from btfscan.simulate._gantry_render import (
+    SliceRenderer,
+    board_textures,
+    encode_response,
+    undistorted_grid,
+)
+from btfscan.simulate._gantry_scene import (
+    GantrySettings,
+    Scene,
+    SliceTruth,
+    build_scene,
+    camera_pose,
+    centre_directions,
+    irradiance,
+    light_azimuth,
+    light_position,
+    nominal_phi_v,
+    phi_v_at,
+)
+
+__all__ = ["GantrySettings", "simulate", "make_rig", "load_material"]
+
+
+# --------------------------------------------------------------------------------------------
+# material
+# --------------------------------------------------------------------------------------------
+class _StandIn:
+    """Stand-in material (used only if btfscan.materials is missing): Lambert checker + Blinn."""
+
+    name = "stand-in"
+    seed = 0
+
+    @staticmethod
+    def texel_centres(size, pitch_mm=0.0747, origin_mm=(0.0, 0.0)):
+        H, W = (size, size) if isinstance(size, int) else size
+        X = origin_mm[0] + (np.arange(W) + 0.5 - W / 2) * pitch_mm
+        Y = origin_mm[1] + (H / 2 - np.arange(H) - 0.5) * pitch_mm
+        return X, Y
+
+    def shade_frame(self, wi, wo, *, X, Y, out=None):
+        Xg, Yg = np.meshgrid(X, Y)
+        chk = ((np.floor(Xg / 1.0) + np.floor(Yg / 1.0)) % 2)[..., None]
+        alb = np.where(chk > 0, np.array([0.6, 0.3, 0.2]), np.array([0.2, 0.4, 0.6]))
+        h = wi + wo
+        h /= np.linalg.norm(h, axis=-1, keepdims=True)
+        cos = np.clip(wi[..., 2], 0, None)[..., None]
+        spec = 0.2 * np.clip(h[..., 2], 0, 1)[..., None] ** 50
+        return ((alb + spec) * cos).astype(np.float32)
+
+
+def load_material(name: str, *, seed: int = 0):
+    try:
+        from btfscan.materials import get_material
+    except ImportError:  # pragma: no cover - only before the materials package exists
+        return _StandIn()
+    return get_material(name, seed=seed)
+
+
+# --------------------------------------------------------------------------------------------
+# rig file of a simulated capture
+# --------------------------------------------------------------------------------------------
+def make_rig(settings: GantrySettings) -> Rig:
+    """The rig file a user of this (simulated) rig would write: nominal values only."""
+    rig = default_rig()
+    return dataclasses.replace(
+        rig,
+        name="btfscan virtual gantry",
+        notes=f"simulated by btfscan {__version__} (btfscan simulate)",
+        gantry=dataclasses.replace(rig.gantry, arm_offset_deg=float(settings.arm_offset_deg),
+                                   camera_distance_mm=float(settings.camera_distance_mm),
+                                   light_distance_mm=float(settings.light_distance_mm),
+                                   led_beam_deg=float(settings.led_beam_deg)),
+        camera=dataclasses.replace(rig.camera, resolution=tuple(int(v) for v in settings.resolution),
+                                   fps=float(settings.fps), auto_exposure=bool(settings.auto_exposure),
+                                   exposure_compensation_ev=float(settings.exposure_compensation_ev)),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# per-process state (inherited by forked workers)
+# --------------------------------------------------------------------------------------------
+_STATE: dict[str, Any] = {}
+
+
+def _video_stream(path: Path, settings: GantrySettings):
+    container = av.open(str(path), mode="w", format="avi")
+    rate = Fraction(settings.fps).limit_denominator(1001)
+    stream = container.add_stream("mjpeg", rate=rate)
+    stream.width, stream.height = settings.resolution
+    stream.pix_fmt = "yuvj420p"
+    cc = stream.codec_context
+    cc.flags |= av.codec.context.Flags.qscale if hasattr(av.codec.context, "Flags") else 0
+    q = int(settings.jpeg_qscale)
+    cc.qmin = q
+    cc.qmax = q
+    return container, stream
+
+
+def _auto_exposure_target(s: GantrySettings) -> float:
+    return s.ae_target * 2.0 ** s.exposure_compensation_ev
+
+
+def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: Path | None, *,
+                 counter=None, frames: range | None = None) -> dict[str, np.ndarray]:
+    """Render every frame of slice ``sl`` (to ``video`` if given); returns its truth columns."""
+    s = scene.settings
+    n = s.frames_per_slice
+    frames = frames if frames is not None else range(n)
+    rng = np.random.default_rng([s.seed, 1000 + sl.index])
+    target = _auto_exposure_target(s)
+    every = max(1, int(s.shade_every))
+    cols: dict[str, list] = {c: [] for c in (
+        "frame", "time_s", "exposure", "shutter_s", "rvec_x", "rvec_y", "rvec_z", "tvec_x", "tvec_y",
+        "tvec_z", "camera_x", "camera_y", "camera_z", "light_x", "light_y", "light_z", "theta_i", "phi_i",
+        "theta_v", "phi_v", "nominal_phi_v", "nominal_phi_i", "irradiance")}
+    container = stream = None
+    if video is not None:
+        container, stream = _video_stream(video, s)
+    key_cache: dict[int, np.ndarray] = {}
+
+    def key_texture(k: int) -> np.ndarray:
+        if k not in key_cache:
+            tk = k / s.fps
+            _, _, C = camera_pose(scene, sl, tk, k)
+            key_cache[k] = renderer.sample_texture(C, light_position(scene, sl, tk))
+            for old in [j for j in key_cache if j < k - every]:
+                del key_cache[old]
+        return key_cache[k]
+
+    tex = None
+    try:
+        exposure = s.fixed_exposure
+        first = frames[0] if len(frames) else 0
+        if s.auto_exposure:  # the camera has settled before the motor starts
+            t0 = key_texture((first // every) * every)
+            exposure = 1.0
+            for _ in range(4):
+                _, m = renderer.render(sl, first, t0, exposure=exposure, shutter=s.shutter_s, noise=False)
+                exposure *= target / max(m, 1e-6)
+        for f in frames:
+            ka = (f // every) * every
+            kb = min(ka + every, n - 1)
+            Ta = key_texture(ka)
+            if kb == ka or f == ka:
+                tex = Ta
+            else:
+                Tb = key_texture(kb)
+                a = (f - ka) / (kb - ka)
+                tex = Ta + np.float32(a) * (Tb - Ta)
+            off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
+            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s, noise_offset=off)
+            if stream is not None:
+                vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+                for pkt in stream.encode(vf):
+                    container.mux(pkt)
+            t = f / s.fps
+            R, tv, C = camera_pose(scene, sl, t, f)
+            L = light_position(scene, sl, t)
+            rvec, _ = cv2.Rodrigues(R)
+            ti, pi, thv, pv = centre_directions(scene, C, L)
+            E0 = float(irradiance(scene, L, scene.origin_s))
+            npv = float(nominal_phi_v(scene, sl, np.array(t)))
+            a_ = scene.rig.gantry.arm_offset_deg
+            npi = (npv + a_) % 360.0 if sl.entry.kind == "axial" else (360.0 + a_ - npv) % 360.0
+            for name, v in (("frame", f), ("time_s", t), ("exposure", exposure), ("shutter_s", s.shutter_s),
+                            ("rvec_x", rvec[0, 0]), ("rvec_y", rvec[1, 0]), ("rvec_z", rvec[2, 0]),
+                            ("tvec_x", tv[0]), ("tvec_y", tv[1]), ("tvec_z", tv[2]),
+                            ("camera_x", C[0]), ("camera_y", C[1]), ("camera_z", C[2]),
+                            ("light_x", L[0]), ("light_y", L[1]), ("light_z", L[2]),
+                            ("theta_i", ti), ("phi_i", pi), ("theta_v", thv), ("phi_v", pv),
+                            ("nominal_phi_v", npv), ("nominal_phi_i", npi), ("irradiance", E0)):
+                cols[name].append(v)
+            if s.auto_exposure:
+                exposure *= (target / max(meter, 1e-6)) ** s.ae_speed
+            if counter is not None:
+                with counter.get_lock():
+                    counter.value += 1
+        if stream is not None:
+            for pkt in stream.encode():
+                container.mux(pkt)
+    finally:
+        if container is not None:
+            container.close()
+    out = {k: np.asarray(v, np.float64) for k, v in cols.items()}
+    out["frame"] = out["frame"].astype(np.int64)
+    out["slice"] = np.full(len(out["frame"]), sl.index, np.int64)
+    return out
+
+
+def _worker(k: int) -> tuple[int, dict]:
+    st = _STATE
+    scene: Scene = st["scene"]
+    sl = scene.slices[k]
+    renderer = SliceRenderer(scene, st["material"], st["black"], grid=st["grid"], board=st["board"])
+    return k, render_slice(scene, sl, renderer, st["root"] / sl.entry.video, counter=st.get("counter"))
+
+
+# --------------------------------------------------------------------------------------------
+# calibration recording
+# --------------------------------------------------------------------------------------------
+def render_calibration(scene: Scene, grid, out_dir: Path) -> list[dict]:
+    """Checkerboard stills from several poses (PNG, 8-bit, same camera); returns their true poses."""
+    s = scene.settings
+    cal: Calibration = scene.rig.calibration
+    rng = np.random.default_rng([s.seed, 4242])
+    XN, YN = grid
+    W, H = s.resolution
+    cols, rows = cal.inner_corners
+    sq = cal.square_mm
+    bw, bh = (cols + 1) * sq, (rows + 1) * sq  # the checkered area
+    margin = sq
+    out_dir.mkdir(parents=True, exist_ok=True)
+    poses = []
+    fmm = s.focal_px / s.camera_distance_mm  # px per mm at the nominal distance
+    lut_resp = scene.rig.camera.response
+    for v in range(s.calibration_views):
+        for _attempt in range(50):
+            tilt = np.radians(rng.uniform(-35, 35, 2))
+            spin = math.radians(rng.uniform(-30, 30) + (90 if v % 3 == 2 else 0))
+            Rb = cv2.Rodrigues(np.array([tilt[0], tilt[1], 0.0]))[0] @ cv2.Rodrigues(np.array([0, 0, spin]))[0]
+            z = s.camera_distance_mm * rng.uniform(0.85, 1.15)
+            half_w = 0.5 * W / fmm * z / s.camera_distance_mm
+            half_h = 0.5 * H / fmm * z / s.camera_distance_mm
+            tx = rng.uniform(-0.35, 0.35) * half_w
+            ty = rng.uniform(-0.3, 0.3) * half_h
+            # board point (u, v) in mm, origin at the first inner corner, u along columns
+            origin = np.array([tx, ty, z]) - Rb @ np.array([bw / 2 - sq, bh / 2 - sq, 0.0])
+            corners = np.array([[-margin - sq, -margin - sq, 0], [bw + margin - sq, -margin - sq, 0],
+                                [bw + margin - sq, bh + margin - sq, 0], [-margin - sq, bh + margin - sq, 0]], float)
+            img_pts, _ = cv2.projectPoints(corners, cv2.Rodrigues(Rb)[0], origin, scene.K, scene.dist)
+            p = img_pts.reshape(-1, 2)
+            if np.all((p[:, 0] > 10) & (p[:, 0] < W - 10) & (p[:, 1] > 10) & (p[:, 1] < H - 10)):
+                break
+        Hc = np.linalg.inv(np.column_stack([Rb[:, 0], Rb[:, 1], origin]))
+        w = Hc[2, 0] * XN + Hc[2, 1] * YN + Hc[2, 2]
+        u = (Hc[0, 0] * XN + Hc[0, 1] * YN + Hc[0, 2]) / w
+        vv = (Hc[1, 0] * XN + Hc[1, 1] * YN + Hc[1, 2]) / w
+        fu = np.abs(np.gradient(u, axis=1)) + np.abs(np.gradient(u, axis=0))
+        fv = np.abs(np.gradient(vv, axis=1)) + np.abs(np.gradient(vv, axis=0))
+        su = np.clip(np.sin(np.pi * (u / sq + 1)) * sq / (np.pi * np.maximum(fu, 1e-6)), -1, 1)
+        sv = np.clip(np.sin(np.pi * (vv / sq + 1)) * sq / (np.pi * np.maximum(fv, 1e-6)), -1, 1)
+        checker = 0.5 + 0.5 * su * sv
+        inside_sq = (u > -sq) & (u < bw - sq) & (vv > -sq) & (vv < bh - sq)
+        inside_card = (u > -sq - margin) & (u < bw - sq + margin) & (vv > -sq - margin) & (vv < bh - sq + margin)
+        alb = np.where(inside_sq, 0.04 + 0.8 * checker, np.where(inside_card, 0.84, 0.12))
+        shade = 0.9 + 0.1 * (XN * 0.5 + YN * 0.3)
+        lin = (alb * shade)[..., None] * np.array([0.5, 0.5, 0.5]) * 0.9
+        lin = lin + np.sqrt(s.noise_shot * lin + s.noise_read**2) * rng.standard_normal(lin.shape)
+        img = np.clip(np.floor(255 * encode_response(lin, lut_resp) + 0.5), 0, 255).astype(np.uint8)
+        name = f"calib_{v:02d}.png"
+        cv2.imwrite(str(out_dir / name), img[..., ::-1])
+        rvec = cv2.Rodrigues(Rb)[0].ravel()
+        poses.append({"file": name, "rvec": [float(x) for x in rvec], "tvec": [float(x) for x in origin]})
+    return poses
+
+
+# --------------------------------------------------------------------------------------------
+# the whole capture
+# --------------------------------------------------------------------------------------------
+def _truth_toml(scene: Scene, material, calib_poses, reference: str | None, elapsed: float) -> dict:
+    s = scene.settings
+    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()
+                if v is not None}
+    settings["camera_matrix_rgb"] = [list(r) for r in s.camera_matrix_rgb]
+    return {
+        "format": "btfscan-truth",
+        "version": 1,
+        "material": getattr(material, "name", "?"),
+        "material_seed": int(getattr(material, "seed", s.seed)),
+        "camera_matrix": [list(map(float, r)) for r in scene.K],
+        "dist_coeffs": [float(x) for x in scene.dist],
+        "sample_depth_mm": float(scene.depth_mm),
+        "sample_tilt_deg": [float(x) for x in scene.tilt_deg],
+        "sample_frame_axes": [list(map(float, r)) for r in scene.R_tilt.T],
+        "colour_matrix": [list(map(float, r)) for r in scene.colour],
+        "led_colour": list(map(float, s.led_colour)),
+        "auto_exposure_target": _auto_exposure_target(s),
+        "reference": reference or "",
+        "reference_pitch_mm": scene.rig.board.crop_size_mm / s.truth_size,
+        "render_seconds": elapsed,
+        "settings": settings,
+        "slices": [{"name": sl.entry.name, "speed_deg_s": sl.speed_deg_s, "start_phi_v_deg": sl.start_phi_v,
+                    "theta_v_deg": sl.theta_v, "theta_i_deg": sl.theta_i, "led_phi_error_deg": sl.led_phi_error,
+                    "roll_deg": sl.roll_deg, "aim_mm": list(sl.aim_mm)} for sl in scene.slices],
+        "calibration": calib_poses,
+    }
+
+
+def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySettings | None = None,
+             progress: bool = True) -> Path:
+    """Record the eight slices of ``material`` on the virtual gantry into the capture folder ``out_dir``.
+
+    Writes ``rig.toml``, ``videos/*.avi``, ``calibration/``, ``targets/`` and (unless
+    ``settings.write_truth`` is False) ``truth/`` (docs/capture-format.md). The folder is written
+    under ``<out_dir>.partial`` and renamed at the end.
+    """
+    s = settings or GantrySettings()
+    if s.seconds_per_slice <= 0 or s.fps <= 0:
+        raise BtfscanError(f"seconds per slice and fps must be > 0, got {s.seconds_per_slice}, {s.fps}")
+    W, H = s.resolution
+    if W < 64 or H < 36 or W % 2 or H % 2:
+        raise BtfscanError(f"resolution must be even and at least 64x36, got {W}x{H}")
+    if s.frames_per_slice < 2:
+        raise BtfscanError("a slice needs at least 2 frames (seconds per slice × fps)")
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise BtfscanError(f"{out}: output folder exists and is not empty")
+    t_start = time.perf_counter()
+    mat = load_material(material, seed=s.seed)
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "videos").mkdir(parents=True)
+    (tmp / "targets").mkdir()
+    rig = make_rig(s)
+    save_rig(rig, tmp / "rig.toml")
+    black = black_reference_brdf()
+    write_utia_brdf(black, tmp / "targets" / "black.brdf")
+    shutil.copy(default_chart_path(), tmp / "targets" / "chart.toml")
+    scene = build_scene(s, rig)
+    grid = undistorted_grid(scene.K, scene.dist, W, H)
+    px_per_mm = s.focal_px / s.camera_distance_mm
+    board = board_textures(scene, min(0.75 / px_per_mm, 0.25))
+    n_total = s.frames_per_slice * len(rig.slices)
+    results: dict[int, dict] = {}
+    counter = mp.get_context("fork").Value("l", 0)
+    _STATE.update(scene=scene, material=mat, black=black, grid=grid, board=board, root=tmp, counter=counter)
+    bar = tqdm(total=n_total, desc=f"simulate {getattr(mat, 'name', material)}", unit="frame",
+               disable=None if progress else True)
+    try:
+        workers = max(1, min(int(s.workers), len(rig.slices), os.cpu_count() or 1))
+        if workers == 1:
+            for k in range(len(rig.slices)):
+                results[k] = _worker(k)[1]
+                bar.update(counter.value - bar.n)
+        else:
+            # warm the numba kernel once, then fork (workers inherit the compiled code and the state)
+            _warm_kernel(SliceRenderer(scene, mat, black, grid=grid, board=board), scene)
+            # longest slices first is irrelevant (all equal); order by recording
+            with mp.get_context("fork").Pool(workers) as pool:
+                pending = pool.imap_unordered(_worker, range(len(rig.slices)))
+                done = 0
+                while done < len(rig.slices):
+                    try:
+                        k, res = pending.next(timeout=0.25)
+                        results[k] = res
+                        done += 1
+                    except mp.TimeoutError:
+                        pass
+                    bar.update(counter.value - bar.n)
+        bar.update(counter.value - bar.n)
+        calib_dir = tmp / rig.calibration.path
+        calib_poses = render_calibration(scene, grid, calib_dir)
+        elapsed = time.perf_counter() - t_start
+        if s.write_truth:
+            (tmp / "truth").mkdir()
+            cols = {c: np.concatenate([results[k][c] for k in range(len(rig.slices))]) for c in results[0]}
+            names = [sl.entry.name for sl in scene.slices]
+            write_truth_frames(tmp / "truth" / "frames.csv", cols, names)
+            ref = None
+            if s.truth_size > 0:
+                from btfscan.materials import write_reference
+
+                ref = "truth/reference.zarr"
+                write_reference(mat, tmp / ref, size=s.truth_size, pitch_mm=rig.board.crop_size_mm / s.truth_size,
+                                seed=s.seed, progress=progress)
+            with open(tmp / "truth" / "truth.toml", "wb") as fh:
+                tomli_w.dump(_truth_toml(scene, mat, calib_poses, ref, elapsed), fh)
+    except BaseException:
+        bar.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        _STATE.clear()
+    bar.close()
+    if out.exists():
+        out.rmdir()
+    os.replace(tmp, out)
+    return out
+
+
+def _warm_kernel(renderer: SliceRenderer, scene: Scene) -> None:
+    """Compile (or load from cache) the render kernel in this process before forking."""
+    tex = np.zeros((renderer.s_n, renderer.s_n, 3), np.float32)
+    renderer.render(scene.slices[0], 0, tex, exposure=1.0, shutter=0.0, noise=False)

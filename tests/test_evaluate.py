@@ -1,0 +1,280 @@
+"""Evaluation: PSNR/SSIM against analytic values and skimage, breakdowns, errors, the quality table."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from skimage.metrics import structural_similarity
+
+from btfscan import BtfscanError
+from btfscan.evaluate import (
+    PSNR_CAP_DB,
+    elevation_group,
+    evaluate,
+    image_errors,
+    psnr_from_mse,
+    srgb_decode,
+    srgb_encode,
+)
+from btfscan.geometry import btf_directions
+from btfscan.io import write_imageset
+
+DIRS = btf_directions()
+
+
+def _btf(path, images, directions=DIRS, **kw):
+    kw.setdefault("kind", "btf")
+    kw.setdefault("sampling", "utia81" if len(directions) == 6561 else "custom")
+    kw.setdefault("dtype", "float32")
+    return write_imageset(path, images, directions, **kw)
+
+
+@pytest.fixture(scope="module")
+def ref_images():
+    rng = np.random.default_rng(1)
+    # Smooth-ish random images in linear values well inside (0, 1): no clipping at exposure 1.
+    base = rng.uniform(0.05, 0.7, size=(6561, 1, 1, 3)).astype(np.float32)
+    tex = rng.uniform(0.8, 1.2, size=(1, 8, 8, 3)).astype(np.float32)
+    return base * tex
+
+
+def test_srgb_roundtrip_and_known_values():
+    x = np.linspace(0, 1, 1001, dtype=np.float32)
+    np.testing.assert_allclose(srgb_decode(srgb_encode(x)), x, atol=2e-6)
+    # Exactly the IEC 61966-2-1 formula at a few points.
+    assert srgb_encode(0.5)[()] == pytest.approx(1.055 * 0.5 ** (1 / 2.4) - 0.055, rel=1e-6)
+    assert srgb_encode(0.001)[()] == pytest.approx(0.01292, rel=1e-5)
+    assert srgb_encode(0.25, exposure=8.0)[()] == 1.0  # clipped
+
+
+@pytest.mark.parametrize("exposure", [1.0, 3.0])
+def test_batched_ssim_equals_skimage(exposure):
+    from skimage import data
+
+    ast = data.astronaut().astype(np.float32) / 255.0  # 512×512×3
+    rng = np.random.default_rng(5)
+    a = np.stack([srgb_decode(ast[0:40, 100:137]), srgb_decode(ast[200:240, 300:337]), rng.random((40, 37, 3), np.float32)])
+    b = np.clip(a + rng.normal(0, 0.05, a.shape).astype(np.float32), 0, None) * np.float32(0.9)
+    m_s, m_l, s = image_errors(a, b, exposure=exposure)
+    for i in range(3):
+        x = srgb_encode(a[i], exposure=exposure).astype(np.float64)
+        y = srgb_encode(b[i], exposure=exposure).astype(np.float64)
+        assert s[i] == pytest.approx(structural_similarity(x, y, channel_axis=-1, data_range=1), abs=1e-6)
+        assert m_s[i] == pytest.approx(np.mean((x - y) ** 2), rel=1e-5)
+        assert m_l[i] == pytest.approx(np.mean((a[i].astype(np.float64) - b[i]) ** 2), rel=1e-5)
+    assert 0 < s.min() < 0.99  # the case is not trivial
+
+
+@pytest.mark.parametrize("exposure", [1.0, 0.7])
+def test_float16_lookup_path_equals_float32_path(exposure):
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-0.1, 1.5, (4, 9, 10, 3)).astype(np.float16)
+    b = (a.astype(np.float32) * rng.uniform(0.8, 1.2, a.shape)).astype(np.float16)
+    r16 = image_errors(a, b, exposure=exposure)
+    r32 = image_errors(a.astype(np.float32), b.astype(np.float32), exposure=exposure)
+    for u, v in zip(r16, r32):
+        np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-12)
+
+
+def test_ssim_small_images_use_smaller_window():
+    a = np.random.default_rng(0).random((2, 5, 6, 3), np.float32)
+    _, _, s = image_errors(a, a * np.float32(0.8))
+    x = srgb_encode(a[0]).astype(np.float64)
+    y = srgb_encode(a[0] * np.float32(0.8)).astype(np.float64)
+    assert s[0] == pytest.approx(structural_similarity(x, y, channel_axis=-1, data_range=1, win_size=5), abs=1e-6)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float16"])
+def test_identical_sets(tmp_path, ref_images, dtype):
+    p = _btf(tmp_path / "a.zarr", ref_images, dtype=dtype)
+    res = evaluate(p, p, progress=False)
+    assert res["psnr_db"] == PSNR_CAP_DB and res["psnr_global_db"] == PSNR_CAP_DB
+    assert res["psnr_linear_db"] == PSNR_CAP_DB
+    assert res["ssim"] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_known_noise_level(tmp_path, ref_images):
+    # ±δ checkerboard in sRGB values (no clipping): per-image sRGB MSE = δ², PSNR = -20 log10 δ.
+    delta = 0.02
+    s_ref = srgb_encode(ref_images)
+    sign = np.where((np.indices((8, 8)).sum(0) % 2)[None, :, :, None] == 0, 1.0, -1.0).astype(np.float32)
+    s_test = s_ref + np.float32(delta) * sign
+    assert s_test.min() > 0 and s_test.max() < 1
+    pa = _btf(tmp_path / "a.zarr", ref_images)
+    pb = _btf(tmp_path / "b.zarr", srgb_decode(s_test))
+    res = evaluate(pa, pb, progress=False)
+    assert res["psnr_db"] == pytest.approx(-20 * math.log10(delta), abs=0.01)
+    assert res["psnr_global_db"] == pytest.approx(-20 * math.log10(delta), abs=0.01)
+    # Linear offset: a constant +ε on every value gives linear PSNR = -20 log10 ε exactly.
+    eps = 0.01
+    pc = _btf(tmp_path / "c.zarr", ref_images + np.float32(eps))
+    res = evaluate(pa, pc, progress=False)
+    assert res["psnr_linear_db"] == pytest.approx(40.0, abs=1e-3)
+    assert res["psnr_linear_global_db"] == pytest.approx(40.0, abs=1e-3)
+    assert res["ssim"] < 1.0
+
+
+def test_breakdowns_add_up_and_worst_named(tmp_path, ref_images):
+    rng = np.random.default_rng(2)
+    test = ref_images * rng.uniform(0.9, 1.1, size=(6561, 1, 1, 1)).astype(np.float32)
+    bad = 4321
+    test[bad] = 0.0  # by far the worst image
+    pa, pb = _btf(tmp_path / "a.zarr", ref_images), _btf(tmp_path / "b.zarr", test)
+    res = evaluate(pa, pb, progress=False, worst=5, chunk_mb=0.2)  # tiny chunks: many streamed runs
+    n = 6561
+    rows = res["by_elevation"]
+    assert len(rows) == 36 and sum(r["n_images"] for r in rows) == n
+    for key in ("mse_srgb_sum", "mse_linear_sum", "ssim_sum"):
+        assert sum(r[key] for r in rows) == pytest.approx(res[key], rel=1e-9)
+        assert sum(g[key] for g in res["by_group"].values()) == pytest.approx(res[key], rel=1e-9)
+    assert res["psnr_global_db"] == pytest.approx(float(psnr_from_mse(res["mse_srgb_sum"] / n)), abs=1e-9)
+    assert res["ssim"] == pytest.approx(res["ssim_sum"] / n, rel=1e-12)
+    # Mean of per-image PSNR over groups, weighted by counts, is the top-level mean.
+    g = res["by_group"]
+    assert sum(v["psnr_db"] * v["n_images"] for v in g.values()) / n == pytest.approx(res["psnr_db"], rel=1e-9)
+    assert [g[k]["n_images"] for k in ("measured", "interpolated", "extrapolated")] == [144, 2356, 4061]
+    w = res["worst"]
+    assert len(w) == 5 and w[0]["index"] == bad
+    assert [w[0][k] for k in ("theta_i", "phi_i", "theta_v", "phi_v")] == DIRS[bad].tolist()
+    assert all(w[i]["psnr_db"] <= w[i + 1]["psnr_db"] for i in range(4))
+    # Streaming in different chunk sizes gives the same numbers.
+    res2 = evaluate(pa, pb, progress=False, worst=5)
+    assert res2["psnr_db"] == pytest.approx(res["psnr_db"], rel=1e-12)
+    assert res2["ssim"] == pytest.approx(res["ssim"], rel=1e-12)
+
+
+def test_elevation_groups():
+    ti = np.array([30.0, 65.0, 45.0, 60.0, 30.0, 0.0, 75.0, 65.0])
+    tv = np.array([65.0, 65.0, 30.0, 45.0, 15.0, 45.0, 30.0, 70.0])
+    assert elevation_group(ti, tv).tolist() == [0, 0, 1, 1, 2, 2, 2, 2]
+
+
+def test_mismatches_are_errors(tmp_path, ref_images):
+    pa = _btf(tmp_path / "a.zarr", ref_images, pixel_pitch_mm=0.1)
+    d2 = DIRS.copy()
+    d2[100, 1] += 5.0
+    pb = _btf(tmp_path / "b.zarr", ref_images, d2, sampling="custom", pixel_pitch_mm=0.1)
+    with pytest.raises(BtfscanError, match="directions differ.*image 100"):
+        evaluate(pa, pb, progress=False)
+    pc = _btf(tmp_path / "c.zarr", ref_images[:, :7], pixel_pitch_mm=0.1)
+    with pytest.raises(BtfscanError, match="texel grid 7×8"):
+        evaluate(pa, pc, progress=False)
+    pd = _btf(tmp_path / "d.zarr", ref_images, pixel_pitch_mm=0.2)
+    with pytest.raises(BtfscanError, match="pixel pitch"):
+        evaluate(pa, pd, progress=False)
+    pe = _btf(tmp_path / "e.zarr", ref_images[:81], DIRS[:81])
+    with pytest.raises(BtfscanError, match="81 images"):
+        evaluate(pa, pe, progress=False)
+    with pytest.raises(BtfscanError, match="no such image set"):
+        evaluate(pa, tmp_path / "missing.zarr", progress=False)
+
+
+def _run_cli(argv):
+    from btfscan import cli
+
+    return cli.main(argv)
+
+
+def test_cli_json_png_and_errors(tmp_path, ref_images, capsys):
+    pa = _btf(tmp_path / "a.zarr", ref_images)
+    pb = _btf(tmp_path / "b.zarr", ref_images * np.float32(0.8))
+    js, png = tmp_path / "r.json", tmp_path / "r.png"
+    rc = _run_cli(["evaluate", str(pa), str(pb), "--json", str(js), "--png", str(png), "--exposure", "1.5", "--worst", "3"])
+    assert rc == 0
+    outs = capsys.readouterr().out
+    assert "by elevation" in outs and "worst images" in outs
+    res = json.loads(js.read_text())
+    for key in ("psnr_db", "ssim", "psnr_linear_db", "psnr_global_db", "by_elevation", "by_group", "worst"):
+        assert key in res
+    assert res["exposure"] == 1.5 and len(res["worst"]) == 3
+    assert 0 < res["ssim"] < 1 and 10 < res["psnr_db"] < 60
+    import cv2
+
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    pc = _btf(tmp_path / "c.zarr", ref_images[:, :, :7])
+    assert _run_cli(["evaluate", str(pa), str(pc)]) == 2
+    assert _run_cli(["evaluate", str(pa), str(tmp_path / "nope.zarr")]) == 2
+
+
+def test_quality_table_with_stand_in_stages(tmp_path, monkeypatch):
+    """The grid, caching and Markdown with stand-in stages whose errors are known analytically."""
+    from btfscan.evaluate import _quality
+
+    calls = {"ref": 0, "sparse": 0}
+
+    def write_reference(name, out_path, *, size, pitch_mm=0.0747, seed=0, progress=True):
+        calls["ref"] += 1
+        img = np.full((6561, size, size, 3), 0.2 if name == "dull" else 0.5, np.float32)
+        return _btf(out_path, img, pixel_pitch_mm=pitch_mm, provenance={"material": name})
+
+    def sparse_slices(source, out_path, *, size=None, progress=True):
+        calls["sparse"] += 1
+        out_path.mkdir()
+        (out_path / "source").write_text(f"{source} {size}")
+        return out_path
+
+    def reconstruct(slice_set_path, out_path, *, method="additive", extrapolation="linear", cosine=False, progress=True):
+        src, size = (slice_set_path / "source").read_text().split()
+        v, size = (0.2 if src == "dull" else 0.5), int(size)
+        off = {"good": 0.001, "bad": 0.1}[method]
+        return _btf(out_path, np.full((6561, size, size, 3), v + off, np.float32), pixel_pitch_mm=0.0747)
+
+    monkeypatch.setattr(
+        _quality,
+        "_stage_api",
+        lambda: (
+            (lambda: [("dull", "d"), ("bright", "b"), ("analytic", "a")], ("dull", "bright"), write_reference),
+            sparse_slices,
+            reconstruct,
+            {"good": object, "bad": object},
+        ),
+    )
+    kw = dict(size=8, work_dir=tmp_path / "work", progress=False, log=lambda s: None)
+    res = _quality.quality_table(**kw)
+    assert [(r["material"], r["method"]) for r in res["rows"]] == [
+        ("dull", "good"), ("dull", "bad"), ("bright", "good"), ("bright", "bad")
+    ]
+    for r in res["rows"]:
+        off = 0.001 if r["method"] == "good" else 0.1
+        assert r["psnr_linear_db"] == pytest.approx(-20 * math.log10(off), abs=1e-3)
+    assert calls == {"ref": 2, "sparse": 2}
+    _quality.quality_table(**kw, methods=["good"])  # cached references and slices are reused
+    assert calls == {"ref": 2, "sparse": 2}
+    with pytest.raises(BtfscanError, match="unknown method 'nope'"):
+        _quality.quality_table(**kw, methods=["nope"])
+    with pytest.raises(BtfscanError, match="unknown material"):
+        _quality.quality_table(**kw, materials=["wool"])
+    md = tmp_path / "quality.md"
+    _quality.write_markdown(res, md, command="btfscan quality-table --size 8")
+    text = md.read_text()
+    assert "`btfscan quality-table --size 8`" in text and "| dull | bad | no |" in text
+    assert "## Metrics" in text
+    # Updating replaces only the generated block.
+    md.write_text(text.replace("## Metrics", "## Metrics\n\nhand-written note"))
+    _quality.write_markdown({**res, "rows": res["rows"][:1]}, md, command="btfscan quality-table --size 9")
+    text = md.read_text()
+    assert "hand-written note" in text and "--size 9" in text and "--size 8" not in text
+    assert "| dull | bad |" not in text
+
+
+@pytest.mark.slow
+def test_quality_table_cli_end_to_end_lambertian(tmp_path):
+    """Real stages on an 8×8 Lambertian patch: with cosine handling and constant extrapolation every
+    method must reconstruct a Lambertian texel exactly (issue 5), without it the θ extrapolation errs."""
+    md, js = tmp_path / "q.md", tmp_path / "q.json"
+    argv = ["quality-table", "--materials", "lambert-white", "--methods", "additive", "--size", "8",
+            "--extrapolation", "constant", "--cosine", "both", "--work", str(tmp_path / "w"),
+            "--out", str(md), "--json", str(js)]
+    assert _run_cli(argv) == 0
+    rows = json.loads(js.read_text())["rows"]
+    by_cos = {r["cosine"]: r for r in rows}
+    assert set(by_cos) == {False, True}
+    assert by_cos[True]["psnr_linear_db"] > 60 and by_cos[True]["ssim"] > 0.999
+    assert by_cos[False]["psnr_linear_db"] < by_cos[True]["psnr_linear_db"] - 10
+    text = md.read_text()
+    assert "| lambert-white | additive | yes |" in text and "--cosine both" in text
+    assert not list((tmp_path / "w").glob("rec_*"))  # reconstructions removed once evaluated

@@ -1,0 +1,127 @@
+"""Stages 2–4 against exact synthetic ground truth: calibration, border detection and
+orientation, pose and view angles, and the height/tilt fit by the PCA criterion."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from btfscan import BtfscanError
+from btfscan.process import (
+    BoardLayout,
+    SamplePlane,
+    Undistorter,
+    calibrate_camera,
+    find_checkerboard,
+    detect_border,
+    fit_sample_plane,
+    pca_residual,
+    projection_map,
+    solve_pose,
+    view_angles,
+)
+from btfscan.process._directions import light_angles, light_position, sample_frame_rotation
+from btfscan.process._synth import checkerboard_view, look_at_pose, noise_texture, render_board, to_srgb8
+from btfscan.geometry import SliceKind, SliceSpec
+
+K = np.array([[1500.0, 0, 400], [0, 1500.0, 225], [0, 0, 1]])
+DIST = np.array([-0.12, 0.08, 0.0, 0.0, 0.0])
+W, H = 800, 450
+LAYOUT = BoardLayout(window_mm=30, border_mm=3, black_mm=12, dot_xy_mm=(0, 21.5), dot_radius_mm=1.5)
+
+
+def test_calibration_recovers_intrinsics():
+    rng = np.random.default_rng(3)
+    views = []
+    for _ in range(10):
+        rv, tv = look_at_pose(rng.uniform(10, 35), rng.uniform(0, 360), 210.0, roll_deg=rng.uniform(-30, 30),
+                              target=(20 + rng.uniform(-2, 2), 12.5 + rng.uniform(-2, 2), 0))
+        views.append(checkerboard_view(K, DIST, rv, tv, width=W, height=H, pattern=(9, 6), square_mm=5.0))
+    cam = calibrate_camera(views, pattern=(9, 6), square_mm=5.0, progress=False)
+    assert cam.rms < 0.3
+    assert cam.K[0, 0] == pytest.approx(1500, rel=0.01) and cam.K[1, 1] == pytest.approx(1500, rel=0.01)
+    assert cam.K[0, 2] == pytest.approx(400, abs=6) and cam.K[1, 2] == pytest.approx(225, abs=6)
+    # where the pattern was seen, the undistortion maps points where the true model says
+    pts = np.concatenate([find_checkerboard(v, (9, 6)) for v in views]).reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(pts, K, DIST, P=K).reshape(-1, 2)
+    est = cv2.undistortPoints(pts, cam.K, cam.dist, P=cam.K).reshape(-1, 2)
+    assert np.sqrt(np.mean(np.sum((ideal - est) ** 2, axis=1))) < 0.5
+    assert Undistorter(cam)(views[0]).shape == views[0].shape
+
+
+def test_calibration_without_pattern_is_an_error():
+    blank = [np.full((H, W), 128, np.uint8)] * 6
+    with pytest.raises(BtfscanError, match=r"calib: the 9×6 checkerboard was found in 0 of 6 frames"):
+        calibrate_camera(blank, pattern=(9, 6), square_mm=5.0, label="calib", progress=False)
+
+
+def _view(theta_v, phi_v, *, plane=SamplePlane(), roll=0.0, dist=None, tex=None):
+    rv, tv = look_at_pose(theta_v, phi_v, 250.0, roll_deg=roll)
+    img = render_board(K, dist, rv, tv, width=W, height=H, layout=LAYOUT, sample=tex, plane=plane)
+    return rv, tv, to_srgb8(img)
+
+
+@pytest.mark.parametrize("theta_v,phi_v,roll", [(30, 0, 0), (65, 123, 0), (30, 250, 10), (65, 300, -5)])
+def test_border_corners_orientation_and_view_angles(theta_v, phi_v, roll):
+    rv, tv, img = _view(theta_v, phi_v, roll=roll)
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    det = detect_border(gray, LAYOUT, K)
+    truth, _ = cv2.projectPoints(LAYOUT.outer_corners(), rv, tv, K, None)
+    err = np.linalg.norm(det.corners - truth.reshape(4, 2), axis=1)
+    assert np.sqrt(np.mean(err**2)) < 0.3  # corners TL, TR, BR, BL in the right order, sub-pixel
+    r, t = solve_pose(det.corners, LAYOUT, K)
+    tvm, pvm = view_angles(r, t)
+    assert tvm == pytest.approx(theta_v, abs=0.1)
+    assert abs((pvm - phi_v + 180) % 360 - 180) < 0.1
+
+
+def test_no_border_is_an_error_naming_the_frame():
+    gray = np.full((H, W), 90, np.uint8)
+    with pytest.raises(BtfscanError, match="slice s frame 7: the white border could not be found"):
+        detect_border(gray, LAYOUT, K, label="slice s frame 7")
+
+
+def test_pca_residual_prefers_aligned_stacks():
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.random((64, 64)).astype(np.float32), (0, 0), 1.5)
+    aligned = np.stack([base * g for g in (0.5, 1.0, 1.5, 2.0)]).reshape(4, -1)
+    shifted = np.stack([np.roll(base, s, axis=1) * g for s, g in zip((0, 1, 2, 3), (0.5, 1.0, 1.5, 2.0))]).reshape(4, -1)
+    assert pca_residual(aligned, 1) < 1e-10
+    assert pca_residual(shifted, 1) > 0.05
+
+
+def test_height_and_tilt_fit_recovers_the_sample_plane():
+    truth = SamplePlane(0.35, 0.004, -0.003)
+    tex = noise_texture(5, cells=160, smooth=1.0)
+    frames, poses = [], []
+    for tv_, pv_ in [(30, 0), (30, 90), (30, 180), (30, 270), (65, 45), (65, 135), (65, 225), (65, 315)]:
+        rv, tv, img = _view(tv_, pv_, plane=truth, tex=tex)
+        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        det = detect_border(g.astype(np.uint8), LAYOUT, K)
+        frames.append(cv2.GaussianBlur(g, (0, 0), 1.0))
+        poses.append(solve_pose(det.corners, LAYOUT, K))
+    fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8))
+    assert fit.plane.height_mm == pytest.approx(0.35, abs=0.05)
+    assert fit.residual < fit.residual_at_zero
+    # registering with the fitted plane puts a sample point where the truth puts it (≤ 0.5 px)
+    rv, tv = poses[5]
+    true_px, _ = cv2.projectPoints(np.array([[5.0, -4.0, truth.z(5.0, -4.0)]]), rv, tv, K, None)
+    pm = projection_map(rv, tv, K, None, size=2, pitch_mm=1.0, origin_mm=(5.0, -4.0), plane=fit.plane)
+    centre = pm.reshape(-1, 2).mean(axis=0)
+    assert np.linalg.norm(centre - true_px.reshape(2)) < 0.5
+
+
+def test_light_and_view_angles_in_the_tilted_sample_frame():
+    plane = SamplePlane(0.2, 0.01, 0.0)
+    R = sample_frame_rotation(plane)
+    n = R.T @ np.array([0, 0, 1.0])
+    assert np.allclose(n, np.array([-0.01, 0, 1]) / np.hypot(0.01, 1))
+    spec = SliceSpec(SliceKind.DIAGONAL, 30.0, 65.0, 120.0)
+    L = light_position(spec, 40.0, distance_mm=250.0)
+    ti, pi = light_angles(L, SamplePlane())
+    assert ti == pytest.approx(30.0) and pi == pytest.approx(80.0)  # 360 + α − φv
+    ti2, _ = light_angles(L, plane)
+    v = L - np.array([0, 0, -0.2])
+    assert ti2 == pytest.approx(np.degrees(np.arccos(n @ v / np.linalg.norm(v))), abs=1e-9)
+    assert abs(ti2 - ti) > 0.01

@@ -1,0 +1,105 @@
+"""Stages 5–7 on analytic cases: response curve, black-reference compensation (paper Eq. 1–2),
+azimuth resampling, colour matrix and ΔE2000, and the stage cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btfscan import BtfscanError
+from btfscan.process import (
+    StageCache,
+    compensation_factor,
+    delta_e2000,
+    fit_colour_matrix,
+    linearize,
+    resample_azimuth,
+)
+from btfscan.process._photometric import black_ring_points, eval_surface, fit_surface
+from btfscan.process._synth import from_srgb8, to_srgb8
+
+
+def test_linearize_inverts_the_srgb_curve():
+    x = np.linspace(0, 1, 1001).astype(np.float32)
+    assert np.abs(linearize(to_srgb8(x)) - x).max() < 0.01
+    assert np.allclose(linearize(np.arange(256, dtype=np.uint8)), from_srgb8(np.arange(256)))
+    assert linearize(np.array([51], np.uint8), "gamma2.2")[0] == pytest.approx(0.2**2.2, rel=1e-5)
+    with pytest.raises(BtfscanError, match="unknown tone curve"):
+        linearize(np.zeros(1, np.uint8), "log")
+
+
+def test_black_ring_points_avoid_chart_and_dot():
+    pts = black_ring_points(18.0, 30.0, exclude=[(-6, -28, 6, -20), (-1.5, 20, 1.5, 23)], margin_mm=0.5)
+    cheb = np.abs(pts).max(axis=1)
+    assert np.all((cheb > 18.5) & (cheb < 29.5)) and len(pts) > 200
+    in_chart = (np.abs(pts[:, 0]) < 6.5) & (pts[:, 1] > -28.5) & (pts[:, 1] < -19.5)
+    assert not in_chart.any()
+
+
+def test_compensation_recovers_exposure_and_nonuniformity():
+    """Camera value = e · E(x, y) · reflectance; K must make K · value = reflectance."""
+    pts = black_ring_points(18.0, 30.0, margin_mm=0.5)
+    e = 0.37
+    E = lambda x, y: 1.0 + 0.004 * x - 0.003 * y + 0.0001 * x * y  # bilinear irradiance
+    B = np.array([0.04, 0.05, 0.06])  # black's known values
+    C = e * E(pts[:, 0], pts[:, 1])[:, None] * B[None, :]
+    x, y = np.meshgrid(np.linspace(-11, 11, 9), np.linspace(-11, 11, 9))
+    K = compensation_factor(pts, C, B, x, y, degree=1)
+    sample = e * E(x, y)  # a white texel of reflectance 1
+    assert np.abs(K * sample - 1).max() < 1e-5
+    # the paper's form: B taken at the frame's directions, same for all points -> same K
+    K2 = compensation_factor(pts, C, np.broadcast_to(B, C.shape), x, y, degree=1)
+    assert np.allclose(K, K2)
+    with pytest.raises(BtfscanError, match="f7: the black reference is not visible"):
+        compensation_factor(pts, C * 0, B, x, y, label="f7")
+
+
+def test_surface_fit_is_exact_for_its_degree():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-30, 30, (50, 2))
+    v = (2 + 0.1 * p[:, 0] + 0.05 * p[:, 1] + 0.001 * p[:, 0] ** 2)[:, None]
+    c = fit_surface(p, v, degree=2)
+    assert np.allclose(eval_surface(c, p[:, 0], p[:, 1], degree=2), v)
+
+
+def test_resample_azimuth_linear_in_phi():
+    phi = np.array([0.0, 14.0, 31.0, 44.0, 61.0, 359.0])
+    imgs = np.sin(np.radians(phi))[:, None, None] * np.ones((6, 2, 2), np.float32)
+    out, lo, hi, w = resample_azimuth(imgs, phi, [15.0, 30.0, 45.0, 0.5])
+    # exact linear interpolation between the bracketing measurements
+    s = np.sin(np.radians(phi))
+    expect = [s[1] + (s[2] - s[1]) / 17, s[1] + 16 * (s[2] - s[1]) / 17, s[3] + (s[4] - s[3]) / 17,
+              s[0] + 0.5 * (s[1] - s[0]) / 14]
+    assert np.allclose(out[:, 0, 0], expect, atol=1e-6)
+    with pytest.raises(BtfscanError, match="no measured frames within 5"):
+        resample_azimuth(imgs, phi, [200.0], max_gap_deg=5.0)
+
+
+def test_colour_matrix_and_delta_e():
+    ref = np.random.default_rng(2).uniform(0.02, 0.9, (24, 3))
+    A = np.array([[0.8, 0.15, 0.0], [0.1, 0.9, 0.05], [0.0, 0.1, 0.7]])  # camera's colour mixing
+    meas = ref @ np.linalg.inv(A).T * 1.0  # so that A · meas = ref
+    M = fit_colour_matrix(meas, ref)
+    assert np.allclose(M, A, atol=1e-9)
+    assert np.allclose(delta_e2000(meas @ M.T, ref), 0, atol=1e-6)
+    assert np.mean(delta_e2000(meas, ref)) > 2
+    # ΔE2000 of a known pair (Sharma et al. 2005 test data, pair 1), via Lab round trip
+    import colour
+
+    lab = np.array([[50.0, 2.6772, -79.7751], [50.0, 0.0, -82.7485]])
+    assert colour.delta_E(lab[0], lab[1], method="CIE 2000") == pytest.approx(2.0425, abs=1e-4)
+
+
+def test_stage_cache_keys_and_atomicity(tmp_path):
+    c = StageCache(tmp_path / "work")
+    k1 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 4})
+    k2 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 2})
+    assert k1 != k2 and k1.startswith("scan-")
+    assert c.load(k1) is None
+    c.save(k1, {"x": np.arange(5.0)}, {"m": [1, 2]})
+    arrays, meta = c.load(k1)
+    assert arrays["x"].tolist() == [0, 1, 2, 3, 4] and meta == {"m": [1, 2]}
+    # an interrupted save (no 'done' marker) is not a hit
+    (tmp_path / "work" / k2).mkdir()
+    (tmp_path / "work" / k2 / "arrays.npz").write_bytes(b"partial")
+    assert c.load(k2) is None

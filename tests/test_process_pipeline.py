@@ -1,0 +1,240 @@
+"""`btfscan process` end to end on a small synthetic capture in the documented format, the stage
+cache (resume, partial rerun), the report, and every bad-input case of issue 4."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import tomllib
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import tomli_w
+import zarr
+
+from btfscan import BtfscanError
+from btfscan.cli import main
+from btfscan.geometry import circular_difference
+from btfscan.io import open_imageset
+from btfscan.process import ProcessSettings, process_capture
+from btfscan.process import _pipeline
+from btfscan.process._synth import write_synthetic_capture
+
+FRAMES = 48  # 7.5° per frame
+SETTINGS = ProcessSettings(window=1, plane_fit_size=48, plane_frames_per_slice=4)
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    root = tmp_path_factory.mktemp("capture") / "cap"
+    root, truth = write_synthetic_capture(root, frames_per_slice=FRAMES, crop_px=32, calib_views=10, seed=1)
+    return root, truth
+
+
+@pytest.fixture(scope="module")
+def processed(capture, tmp_path_factory):
+    root, truth = capture
+    out = tmp_path_factory.mktemp("out") / "slices.zarr"
+    rep = out.parent / "report"
+    path = process_capture(root, out, report=rep, settings=SETTINGS, progress=False)
+    return path, rep, truth
+
+
+def test_end_to_end_accuracy(processed):
+    path, rep, truth = processed
+    ds = open_imageset(path, kind="slices")
+    assert ds.shape == (240, 32, 32, 3) and ds.sampling == "slices"
+    assert sorted(np.bincount(ds.slice_index).tolist()) == [30] * 8
+    g = zarr.open_group(str(path), mode="r")
+    frames = g["frame_index"][...]
+    meas = g["measured_directions"][...]
+    specs = ds.slices
+    # view directions against the truth (camera at 7.5°·k, nominal elevation; sample 0.3 mm deep)
+    tv_true = np.array([specs[i].theta_v for i in ds.slice_index])
+    pv_true = frames * 360.0 / FRAMES
+    assert np.sqrt(np.mean((meas[:, 2] - tv_true) ** 2)) < 0.5
+    assert np.sqrt(np.mean(circular_difference(meas[:, 3], pv_true) ** 2)) < 0.5
+    # arm coupling: φi from φv and α for every image
+    for k in range(240):
+        s = specs[ds.slice_index[k]]
+        assert abs(circular_difference(ds.directions[k, 1], s.light_azimuth(ds.directions[k, 3]))) < 0.2
+    # height of the sample plane below the border
+    plane = ds.provenance["plane"]["plane"]
+    assert plane["height_mm"] == pytest.approx(0.3, abs=0.05)
+    # exposure compensation: the Lambertian sample reads the same in every frame of a slice,
+    # although the simulated auto exposure varies by ±20 %
+    img = ds.images[...].astype(np.float32)
+    for sl in range(8):
+        m = img[ds.slice_index == sl].mean(axis=(1, 2, 3))
+        assert m.std() / m.mean() < 0.02
+    # value convention: reflectance · cos θi (texture mean ≈ 0.4 → 0.4·cos θi within 15 %)
+    for sl in range(8):
+        m = img[ds.slice_index == sl].mean()
+        assert m == pytest.approx(0.4 * np.cos(np.radians(specs[sl].theta_i)), rel=0.15)
+    assert ds.provenance["delta_e2000_mean"] < ds.provenance["delta_e2000_before_mean"]
+    # the report
+    html = (rep / "index.html").read_text()
+    for src in re.findall(r"src='([^']+)'", html):
+        assert (rep / src).is_file()
+    assert "Stage times" in html and "Colour chart" in html
+
+
+def test_cache_resumes_and_reruns_only_what_changed(processed, capture, monkeypatch):
+    path, _, _ = processed
+    root, _ = capture
+
+    def boom(*a, **k):
+        raise AssertionError("stage recomputed although cached")
+
+    before = open_imageset(path).images[...]
+    monkeypatch.setattr(_pipeline, "scan_video", boom)
+    monkeypatch.setattr(_pipeline, "detect_border", boom)
+    monkeypatch.setattr(_pipeline, "fit_sample_plane", boom)
+    # same settings: everything from the cache, same result
+    process_capture(root, path, settings=SETTINGS, progress=False)
+    assert np.array_equal(open_imageset(path).images[...], before)
+    # a compensation setting: only the per-slice stage reruns (scan, selection, plane stay cached)
+    import dataclasses
+
+    process_capture(root, path, settings=dataclasses.replace(SETTINGS, black_degree=0), progress=False)
+    assert not np.array_equal(open_imageset(path).images[...], before)
+
+
+# --------------------------------------------------------------------------------------------
+# bad input: a clear error, a non-zero exit, no output that looks complete
+
+
+def _copy(capture, tmp_path) -> Path:
+    root, _ = capture
+    dst = tmp_path / "cap"
+    shutil.copytree(root, dst)
+    return dst
+
+
+def _run_fails(cap: Path, tmp_path, capsys, pattern: str) -> None:
+    out = tmp_path / "o.zarr"
+    rc = main(["process", str(cap), "--out", str(out), "--no-progress", "--window", "1"])
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert re.search(pattern, err), err
+    assert not out.exists()
+
+
+def _edit_rig(cap: Path, f) -> None:
+    d = tomllib.loads((cap / "rig.toml").read_text())
+    f(d)
+    (cap / "rig.toml").write_text(tomli_w.dumps(d))
+
+
+def _write_video(path: Path, frames, fps=30):
+    c = av.open(str(path), "w")
+    st = c.add_stream("mjpeg", rate=fps)
+    st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuvj420p"
+    for f in frames:
+        for p in st.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+            c.mux(p)
+    for p in st.encode():
+        c.mux(p)
+    c.close()
+
+
+def test_missing_video(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    (cap / "videos" / "axial_65_30.avi").unlink()
+    _run_fails(cap, tmp_path, capsys, r"slices\[1\]\.video.*axial_65_30\.avi.*does not exist")
+
+
+def test_extra_video(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    shutil.copy(cap / "videos" / "axial_30_30.avi", cap / "videos" / "axial_30_30_retake.avi")
+    _run_fails(cap, tmp_path, capsys, r"axial_30_30_retake\.avi: video not listed in rig\.toml")
+
+
+def test_unreadable_video(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    (cap / "videos" / "diagonal_30_65.avi").write_bytes(b"\x00garbage" * 1000)
+    _run_fails(cap, tmp_path, capsys, r"diagonal_30_65\.avi: unreadable video")
+
+
+def test_truncated_video(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    v = cap / "videos" / "diagonal_65_65.avi"
+    data = v.read_bytes()
+    v.write_bytes(data[: int(len(data) * 0.6)])
+    _run_fails(cap, tmp_path, capsys, r"diagonal_65_65\.avi: .*(truncated|unreadable)")
+
+
+def test_wrong_resolution_and_frame_rate(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+
+    def res(d):
+        d["camera"]["resolution"] = [1280, 720]
+
+    _edit_rig(cap, res)
+    _run_fails(cap, tmp_path, capsys, r"\.avi: slice \w+: video is 480×270, rig\.toml camera\.resolution says 1280×720")
+    cap2 = tmp_path / "cap2"
+    shutil.copytree(capture[0], cap2)
+
+    def fps(d):
+        d["camera"]["fps"] = 25.0
+
+    _edit_rig(cap2, fps)
+    _run_fails(cap2, tmp_path, capsys, r"video runs at 30 fps, rig\.toml camera\.fps says 25")
+
+
+def test_rig_contradicting_the_videos(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+
+    def drop(d):
+        d["slices"] = d["slices"][:7]
+
+    _edit_rig(cap, drop)
+    # the eighth video is now an extra file, and a canonical slice is missing
+    _run_fails(cap, tmp_path, capsys, r"(video not listed in rig\.toml|missing canonical slice)")
+
+
+def test_missing_targets(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    (cap / "targets" / "black.brdf").unlink()
+    _run_fails(cap, tmp_path, capsys, r"field 'black\.brdf'.*targets/black\.brdf.*does not exist")
+    cap2 = tmp_path / "cap2"
+    shutil.copytree(capture[0], cap2)
+    (cap2 / "targets" / "black.brdf").write_bytes(b"\0" * 100)
+    _run_fails(cap2, tmp_path, capsys, r"black\.brdf: expected a UTIA BRDF binary")
+
+
+def test_frames_without_border(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    grey = [np.full((270, 480, 3), 90 + (k % 3), np.uint8) for k in range(FRAMES)]
+    _write_video(cap / "videos" / "axial_30_65.avi", grey)
+    _run_fails(cap, tmp_path, capsys, r"slice axial_30_65 .*frame \d+: the white border could not be found")
+
+
+def test_frames_too_dark(capture, tmp_path, capsys):
+    cap = _copy(capture, tmp_path)
+    dark = [np.full((270, 480, 3), 1, np.uint8) for k in range(FRAMES)]
+    _write_video(cap / "videos" / "diagonal_30_30.avi", dark)
+    _run_fails(cap, tmp_path, capsys, r"slice diagonal_30_30 .*no usable frame for azimuth .*too dark")
+
+
+def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkeypatch):
+    path, _, _ = processed
+    root, _ = capture
+    out = tmp_path / "x.zarr"
+    shutil.copytree(str(path) + ".work", str(out) + ".work")  # every stage cached: fail while writing
+
+    def fail(*a, **k):
+        raise BtfscanError("simulated failure while writing")
+
+    from btfscan.io._store import ImageSetWriter
+
+    monkeypatch.setattr(ImageSetWriter, "add_array", fail)
+    with pytest.raises(BtfscanError, match="simulated failure"):
+        process_capture(root, out, settings=SETTINGS, progress=False)
+    assert not out.exists()
+    with pytest.raises(BtfscanError, match="interrupted write"):
+        open_imageset(out)
