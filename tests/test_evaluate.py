@@ -20,7 +20,7 @@ from btfscan.evaluate import (
     srgb_encode,
 )
 from btfscan.geometry import btf_directions
-from btfscan.io import write_imageset
+from btfscan.io import open_imageset, write_imageset
 
 DIRS = btf_directions()
 
@@ -195,6 +195,11 @@ def test_cli_json_png_and_errors(tmp_path, ref_images, capsys):
 
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    from btfscan.evaluate import save_comparison_png
+
+    png2 = save_comparison_png(pa, pb, tmp_path / "s.png", indices=[0, 1])
+    sheet = cv2.imread(str(png2))
+    assert sheet is not None and sheet.shape[0] < img.shape[0]  # two rows instead of four + three worst
     pc = _btf(tmp_path / "c.zarr", ref_images[:, :, :7])
     assert _run_cli(["evaluate", str(pa), str(pc)]) == 2
     assert _run_cli(["evaluate", str(pa), str(tmp_path / "nope.zarr")]) == 2
@@ -278,3 +283,40 @@ def test_quality_table_cli_end_to_end_lambertian(tmp_path):
     text = md.read_text()
     assert "| lambert-white | additive | yes |" in text and "--cosine both" in text
     assert not list((tmp_path / "w").glob("rec_*"))  # reconstructions removed once evaluated
+
+
+def test_streaming_reads_bounded_runs(tmp_path, ref_images):
+    """Images are read in runs of whole store chunks within the memory budget, never all at once."""
+    from btfscan.evaluate._evaluate import image_metrics
+
+    class Recording:
+        def __init__(self, ds):
+            self._ds, self.reads = ds, []
+
+        def __getattr__(self, name):
+            return getattr(self._ds, name)
+
+        @property
+        def images(self):
+            outer = self
+
+            class Arr:
+                chunks, dtype, shape = self._ds.images.chunks, self._ds.images.dtype, self._ds.images.shape
+
+                def __getitem__(self, key):
+                    outer.reads.append((key.start, key.stop))
+                    return outer._ds.images[key]
+
+            return Arr()
+
+    pa = _btf(tmp_path / "a.zarr", ref_images)
+    pb = _btf(tmp_path / "b.zarr", ref_images * np.float32(0.5))
+    ra, rb = Recording(open_imageset(pa)), Recording(open_imageset(pb))
+    per_image_mb = 8 * 8 * 3 * 4 / 2**20
+    got = image_metrics(ra, rb, chunk_mb=200 * per_image_mb, progress=False)
+    sizes = [e - s for s, e in ra.reads]
+    assert ra.reads == rb.reads and sum(sizes) == 6561 and ra.reads[0][0] == 0
+    assert max(sizes) == 162 and all(s % 81 == 0 for s in sizes)  # 200 images' budget -> 2 store chunks
+    assert all(a[1] == b[0] for a, b in zip(ra.reads, ra.reads[1:]))  # contiguous, each once
+    whole = image_errors(ref_images, ref_images * np.float32(0.5))
+    np.testing.assert_allclose(got["ssim"], whole[2], rtol=1e-12)

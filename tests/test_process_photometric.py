@@ -103,3 +103,24 @@ def test_stage_cache_keys_and_atomicity(tmp_path):
     (tmp_path / "work" / k2).mkdir()
     (tmp_path / "work" / k2 / "arrays.npz").write_bytes(b"partial")
     assert c.load(k2) is None
+
+
+def test_beam_model_removes_the_interpolation_bias():
+    """A Gaussian LED beam is dome-shaped: interpolating from the ring alone overestimates K at the
+    centre; dividing by the modelled irradiance first makes it exact."""
+    from btfscan.process._photometric import led_irradiance
+
+    pts = black_ring_points(18.0, 30.0, margin_mm=0.5)
+    L = 250.0 * np.array([np.sin(np.radians(30)) * np.cos(1.0), np.sin(np.radians(30)) * np.sin(1.0),
+                          np.cos(np.radians(30))])
+    p3 = np.column_stack([pts, np.zeros(len(pts))])
+    e, B = 0.6, np.array([0.04, 0.04, 0.05])
+    C = e * led_irradiance(p3, L, beam_deg=20.0)[:, None] * B
+    x, y = np.meshgrid(np.linspace(-11, 11, 7), np.linspace(-11, 11, 7))
+    t3 = np.stack([x, y, np.full_like(x, -0.2)], axis=-1)
+    truth = e * led_irradiance(t3, L, beam_deg=20.0)
+    plain = compensation_factor(pts, C, B, x, y)
+    modelled = compensation_factor(pts, C, B, x, y, model_black=led_irradiance(p3, L, beam_deg=20.0),
+                                   model_target=led_irradiance(t3, L, beam_deg=20.0))
+    assert np.abs(modelled * truth - 1).max() < 1e-4
+    assert np.abs(plain * truth - 1).max() > 0.03

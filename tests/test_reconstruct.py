@@ -112,7 +112,7 @@ def test_stage_b_is_bilinear_in_elevation():
         np.testing.assert_allclose(yc[:, 0, 0, 0], lin(tc)[:, 0, 0, 0], rtol=1e-5)
 
 
-@pytest.mark.parametrize("method", MY_METHODS)
+@pytest.mark.parametrize("method", sorted(METHODS))
 def test_lambertian_exact_with_cosine_and_constant(method):
     albedo = np.array([0.8, 0.5, 0.2], np.float32)
 
@@ -223,7 +223,7 @@ def test_reconstruct_store_matches_array(tmp_path, method):
 
 def test_reconstruct_float16_default(tmp_path):
     path, x, dirs, idx = _slice_store(tmp_path, 9, 9)
-    out = reconstruct(path, tmp_path / "btf.zarr", block=4, progress=False, scheduler="synchronous")
+    out = reconstruct(path, tmp_path / "btf.zarr", block=5, progress=False, scheduler="synchronous")
     ds = open_imageset(out)
     assert ds.images.dtype == np.float16
     ref = reconstruct_array(x, directions=dirs, slice_index=idx, slices=SLICES)
@@ -284,3 +284,38 @@ def test_float16_conversion_matches_numpy():
     got = to_float16(a.reshape(42, 9, 37, 1))
     assert got.dtype == np.float16 and got.shape == (42, 9, 37, 1)
     np.testing.assert_array_equal(got.reshape(42, 333), want)
+
+
+def test_reconstruct_stores_method_maps(tmp_path):
+    """A plug-in method's per-texel maps come back from every block and are stored whole."""
+    from btfscan.reconstruct import Prepared, register_method
+    from btfscan.reconstruct._registry import METHODS as registry
+
+    class MeanPrepared(Prepared):
+        def __init__(self, s, t):
+            self.n_samples, self.n_targets = s, t
+
+        def apply(self, block):
+            return np.broadcast_to(block.mean(axis=0), (self.n_targets,) + block.shape[1:]).copy()
+
+        def maps(self, block):
+            return {"sample_mean": block.mean(axis=0), "sample_max": block.max(axis=0)[..., :1]}
+
+    @register_method("test-mean", linear=False, description="test only")
+    class MeanMethod:
+        def prepare(self, *, slice_directions, target_directions, **_):
+            return MeanPrepared(len(slice_directions), len(target_directions))
+
+    try:
+        path, x, *_ = _slice_store(tmp_path)
+        out = reconstruct(path, tmp_path / "btf.zarr", method="test-mean", block=8, dtype="float32",
+                          progress=False)
+        import zarr
+
+        g = zarr.open_group(str(out), mode="r")
+        assert sorted(g.attrs["maps"]) == ["sample_max", "sample_mean"]
+        np.testing.assert_allclose(g["sample_mean"][...], x.mean(axis=0), rtol=1e-6)
+        np.testing.assert_array_equal(g["sample_max"][...], x.max(axis=0)[..., :1])
+        np.testing.assert_allclose(open_imageset(out).images[100], x.mean(axis=0), rtol=1e-6)
+    finally:
+        registry.pop("test-mean", None)

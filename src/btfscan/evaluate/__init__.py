@@ -24,7 +24,7 @@ from btfscan.evaluate._evaluate import (
 )
 from btfscan.evaluate._metrics import PSNR_CAP_DB, image_errors, psnr_from_mse, srgb_decode, srgb_encode
 from btfscan.evaluate._quality import markdown_table, quality_table, write_markdown
-from btfscan.evaluate._render import contact_sheet
+from btfscan.evaluate._render import contact_sheet, save_comparison_png
 
 __all__ = [
     "GROUPS",
@@ -38,6 +38,7 @@ __all__ = [
     "markdown_table",
     "psnr_from_mse",
     "quality_table",
+    "save_comparison_png",
     "srgb_decode",
     "srgb_encode",
     "summarize",

@@ -70,12 +70,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.json:
         write_json(res, args.json)
     if args.png:
-        from btfscan.evaluate._render import contact_sheet, default_indices
-        from btfscan.io import open_imageset
+        from btfscan.evaluate._render import save_comparison_png
 
-        ref, test = open_imageset(args.reference), open_imageset(args.test)
-        idx = default_indices(ref, [w["index"] for w in res["worst"][:4]])
-        contact_sheet(ref, test, args.png, indices=idx, exposure=args.exposure)
+        save_comparison_png(args.reference, args.test, args.png, result=res, exposure=args.exposure)
     return 0
 
 

@@ -91,3 +91,28 @@ def contact_sheet(
     plt.close(fig)
     os.replace(tmp, p)
     return p
+
+
+def save_comparison_png(
+    reference: Any,
+    test: Any,
+    out_png: str | os.PathLike,
+    *,
+    indices: Sequence[int] | None = None,
+    result: dict | None = None,
+    exposure: float = 1.0,
+    diff_gain: float = 4.0,
+) -> Path:
+    """Contact sheet of two image sets given as paths or opened sets.
+
+    Without ``indices``: the :data:`DEFAULT_DIRECTIONS` present, plus the four worst images of
+    ``result`` (an :func:`btfscan.evaluate.evaluate` result) when given.
+    """
+    from btfscan.io import open_imageset
+
+    ref = reference if hasattr(reference, "images") else open_imageset(reference)
+    tst = test if hasattr(test, "images") else open_imageset(test)
+    if indices is None:
+        worst = [w["index"] for w in (result or {}).get("worst", [])[:4]]
+        indices = default_indices(ref, worst) or [0]
+    return contact_sheet(ref, tst, out_png, indices=indices, exposure=exposure, diff_gain=diff_gain)

@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from btfscan._errors import BtfscanError
+from btfscan.materials import _fast as F
 from btfscan.materials import _kernels as K
 
 DEFAULT_PITCH_MM = 0.0747  # 340 DPI, the rig's crop (paper §IV-C)
@@ -159,6 +160,7 @@ class Material:
         import copy
 
         m = copy.copy(self)
+        m.__dict__.pop("_fast", None)
         m.name = self.name + ":svbrdf"
         m._hmin = m._hmax = 0.0  # no march: visible point = reference point
         m._hor = np.zeros_like(self._hor)
@@ -244,10 +246,32 @@ class Material:
         WO = np.ascontiguousarray(np.broadcast_to(wo, (H, W, 3)), dtype=np.float64)
         if out is None:
             out = np.empty((H, W, 3), np.float32)
+        ft = self._fast_tables()
+        F.shade_frame_fast(ft["quad"], self._tab, ft["hor"], ft["flags"], self._dx, self._dy, self._hmin,
+                           self._hmax, np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
+                           WI, WO, self._prm, MAX_MARCH_STEPS, out)
+        return out
+
+    def _shade_frame_exact(self, wi: NDArray, wo: NDArray, *, X: NDArray, Y: NDArray) -> NDArray:
+        """The reference (unoptimised) per-frame kernel, for tests of the fast path."""
+        H, W = Y.shape[0], X.shape[0]
+        WI = np.ascontiguousarray(np.broadcast_to(wi, (H, W, 3)), dtype=np.float64)
+        WO = np.ascontiguousarray(np.broadcast_to(wo, (H, W, 3)), dtype=np.float64)
+        out = np.empty((H, W, 3), np.float32)
         K.shade_frame(self.height_mm, self._tab, self._hor, self._dx, self._dy, self._hmin, self._hmax,
                       np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
                       WI, WO, self._prm, MAX_MARCH_STEPS, out)
         return out
+
+    def _fast_tables(self) -> dict:
+        # derived from _tab/_hor/height/_prm; keyed on their identity so that copies
+        # (svbrdf) and edited tables get their own
+        key = (id(self._tab), id(self.height_mm), id(self._hor))
+        ft = self.__dict__.get("_fast")
+        if ft is None or ft[0] != key:
+            ft = (key, F.build_fast_tables(self._tab, self.height_mm, self._hor))
+            self._fast = ft
+        return ft[1]
 
     def _view_attributes(self, v: NDArray, X: NDArray, Y: NDArray) -> tuple[NDArray, NDArray]:
         H, W = Y.size, X.size

@@ -117,26 +117,84 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
     }
 
 
+_HEADER = ["| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
+           "θi RMS ° (rig) | process s |", "|---|---|---|---|---|---|---|---|---|"]
+_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 90 (full size) |"
+
+
+def format_row(name: str, r: dict) -> str:
+    return (f"| {name} | {r['theta_v_rms_deg']:.3f} | {r['phi_v_rms_deg']:.3f} | {r['corner_rms_px']:.2f} | "
+            f"{r['height_error_mm']:.3f} | {r['exposure_residual_pct']:.2f} | {r['delta_e2000_mean']:.2f} | "
+            f"{r['theta_i_rms_deg']:.2f} | {r['stage_times_s'].get('total', float('nan')):.1f} |")
+
+
 def format_table(results: dict[str, dict], *, command: str) -> str:
-    lines = [f"Measured with `{command}`.", "",
-             "| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
-             "θi RMS ° (rig) | process s |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for name, r in results.items():
-        lines.append(f"| {name} | {r['theta_v_rms_deg']:.3f} | {r['phi_v_rms_deg']:.3f} | {r['corner_rms_px']:.2f} | "
-                     f"{r['height_error_mm']:.3f} | {r['exposure_residual_pct']:.2f} | {r['delta_e2000_mean']:.2f} | "
-                     f"{r['theta_i_rms_deg']:.2f} | {r['stage_times_s'].get('total', float('nan')):.1f} |")
-    lines.append("| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 90 (full size) |")
-    return "\n".join(lines)
+    return "\n".join([f"Rows written by `{command}` (one row per capture).", "", *_HEADER,
+                      *(format_row(n, r) for n, r in results.items()), _TARGET])
 
 
-def write_docs_table(docs: str | os.PathLike, table: str) -> Path:
+def write_docs_table(docs: str | os.PathLike, name: str, result: dict, *, command: str) -> Path:
+    """Add or replace the row ``name`` of the accuracy table in ``docs`` (between the markers)."""
     p = Path(docs)
     text = p.read_text() if p.exists() else ""
-    block = f"<!-- accuracy:start -->\n{table}\n<!-- accuracy:end -->"
-    if "<!-- accuracy:start -->" in text:
-        text = re.sub(r"<!-- accuracy:start -->.*?<!-- accuracy:end -->", lambda m: block, text, flags=re.S)
+    rows: dict[str, str] = {}
+    m = re.search(r"<!-- accuracy:start -->(.*?)<!-- accuracy:end -->", text, flags=re.S)
+    if m:
+        for line in m.group(1).splitlines():
+            if line.startswith("| ") and not line.startswith("| capture") and not line.startswith("| target"):
+                rows[line.split("|")[1].strip()] = line
+    rows[name] = format_row(name, result)
+    body = "\n".join([f"Rows written by `{command}` (one row per capture; see the commands below).", "",
+                      *_HEADER, *rows.values(), _TARGET])
+    block = f"<!-- accuracy:start -->\n{body}\n<!-- accuracy:end -->"
+    if m:
+        text = text[: m.start()] + block + text[m.end():]
     else:
         text = text.rstrip() + "\n\n## Accuracy against the simulator's truth\n\n" + block + "\n"
     p.write_text(text)
     return p
+
+
+def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, work_dir: str | os.PathLike, *,
+               method: str = "additive", progress: bool = False) -> dict:
+    """PSNR of the BTF reconstructed from ``process(simulate(M))`` and from ``sparse(M)``, both
+    against the capture's dense reference ``truth/reference.zarr`` (issue 4: within 1.5 dB).
+
+    The processed slice set is sampled (bilinearly, at the reference's texel centres) onto the
+    reference's texel grid first, so both reconstructions share grid and pitch with it.
+    """
+    import tomllib
+
+    from btfscan.evaluate import evaluate
+    from btfscan.io import load_capture, open_imageset, write_imageset
+    from btfscan.reconstruct import reconstruct
+    from btfscan.simulate import sparse_slices
+
+    cap = load_capture(capture_dir)
+    if cap.truth is None or not (cap.truth / "reference.zarr").exists():
+        raise BtfscanError(f"{cap.root}: no truth/reference.zarr to compare with")
+    with open(cap.truth / "truth.toml", "rb") as fh:
+        meta = tomllib.load(fh)
+    ref = open_imageset(cap.truth / "reference.zarr", kind="btf")
+    n, pitch = ref.width, ref.pixel_pitch_mm
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    ds = open_imageset(slices_path, kind="slices")
+    c = (np.arange(n) + 0.5 - n / 2) * pitch  # reference texel centres (mm)
+    u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
+    v = -c / ds.pixel_pitch_mm + ds.height / 2 - 0.5
+    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+    imgs = np.stack([cv2.remap(ds.image(k), mx, my, cv2.INTER_LINEAR) for k in range(ds.n_images)])
+    small = write_imageset(work / "processed-small.zarr", imgs, ds.directions, kind="slices", sampling="slices",
+                           slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32")
+    alpha = ds.slices[0].arm_offset
+    sp = sparse_slices(meta["material"], work / "sparse.zarr", size=n, arm_offset=alpha, pitch_mm=pitch,
+                       seed=int(meta.get("material_seed", 0)), progress=progress)
+    out = {}
+    for name, src in (("process", small), ("sparse", sp)):
+        btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress)
+        r = evaluate(cap.truth / "reference.zarr", btf, progress=progress)
+        out[f"psnr_{name}_db"] = float(r["psnr_db"])
+    out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
+    out["method"] = method
+    return out

@@ -57,14 +57,13 @@ def _accuracy(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from btfscan.process._accuracy import TARGETS, accuracy, format_table, write_docs_table
+    from btfscan.process._accuracy import TARGETS, accuracy, write_docs_table
 
     r = accuracy(args.capture, args.slices)
     print(json.dumps(r, indent=1))
     if args.docs:
         name = args.name or Path(args.capture).name
-        cmd = f"btfscan process-accuracy {args.capture} --slices {args.slices} --docs {args.docs}"
-        write_docs_table(args.docs, format_table({name: r}, command=cmd))
+        write_docs_table(args.docs, name, r, command="btfscan process-accuracy CAPTURE --slices SLICES --docs DOCS")
     failed = [k for k, lim in TARGETS.items() if not (r.get(k, float("nan")) <= lim)]
     if failed:
         print("above target: " + ", ".join(failed))

@@ -75,6 +75,21 @@ def black_ring_points(
     return np.column_stack([x[ok], y[ok]])
 
 
+def led_irradiance(points: NDArray, light_pos: NDArray, *, beam_deg: float | None) -> NDArray[np.float64]:
+    """Relative irradiance (1 at the board origin) of an LED at ``light_pos`` aimed at the origin,
+    at points (..., 3): inverse square × a Gaussian beam whose full width at half maximum is
+    ``beam_deg`` (None: no beam profile)."""
+    L = np.asarray(light_pos, np.float64)
+    d = np.asarray(points, np.float64) - L
+    r2 = np.sum(d * d, axis=-1)
+    e = float(L @ L) / r2
+    if beam_deg:
+        axis = -L / np.linalg.norm(L)
+        psi = np.degrees(np.arccos(np.clip(np.sum(d * axis, axis=-1) / np.sqrt(r2), -1, 1)))
+        e = e * np.exp(-np.log(2) * (psi / (beam_deg / 2)) ** 2)
+    return e
+
+
 def _design(x: NDArray, y: NDArray, degree: int, scale: float) -> NDArray:
     x, y = np.asarray(x) / scale, np.asarray(y) / scale
     cols = [np.ones_like(x), x, y]
@@ -107,19 +122,29 @@ def compensation_factor(
     *,
     degree: int = 1,
     label: str = "frame",
+    model_black: NDArray | None = None,
+    model_target: NDArray | None = None,
 ) -> NDArray[np.float32]:
     """K(x, y) of paper Eq. 1 on the texel grid (x_mm, y_mm).
 
     ``black_values`` (P, 3) are the linear camera values C at the black points,
     ``black_reference`` (P, 3) or (3,) the black material's known values B there.
+    ``model_black`` (P,) and ``model_target`` (shape of x_mm) optionally give a model of the
+    relative irradiance (e.g. the LED's beam and distance, :func:`led_irradiance`): the
+    surface is then fitted to the ratio divided by the model, and multiplied back, so the
+    interpolation only has to carry what the model misses (exposure, small errors).
     """
     C = np.asarray(black_values, np.float64)
     B = np.broadcast_to(np.asarray(black_reference, np.float64), C.shape)
     if np.median(C) <= 1e-4:
         raise BtfscanError(f"{label}: the black reference is not visible (too dark) — frame underexposed?")
     ratio = C / np.maximum(B, 1e-9)  # exposure × irradiance per channel
+    if model_black is not None:
+        ratio = ratio / np.asarray(model_black, np.float64)[:, None]
     coef = fit_surface(black_points_mm, ratio, degree=degree)
     S = eval_surface(coef, np.asarray(x_mm), np.asarray(y_mm), degree=degree)
+    if model_target is not None:
+        S = S * np.asarray(model_target, np.float64)[..., None]
     S = np.maximum(S, 1e-6)
     return (np.mean(1.0 / S, axis=-1)).astype(np.float32)
 

@@ -58,6 +58,7 @@ from btfscan.process._photometric import (
     eval_surface,
     fit_colour_matrix,
     fit_surface,
+    led_irradiance,
     linearize,
     resample_azimuth,
 )
@@ -91,8 +92,11 @@ class ProcessSettings:
     plane_fit_size: int = 96
     plane_pca_k: int = 3
     plane_height_range_mm: tuple[float, float] = (0.0, 1.0)
+    plane_prior_height_mm: float = 0.2  # kept when the sample has no texture to align (SPEC §3: ≥ 0.1 mm)
+    plane_min_gain: float = 0.05
     black_degree: int = 1
     black_per_point_brdf: bool = True
+    black_beam_model: bool = True  # divide by the LED's modelled irradiance before interpolating
     resample: bool = True
     colour: bool = True
     dtype: str = "float16"
@@ -101,6 +105,16 @@ class ProcessSettings:
         d = asdict(self)
         d["plane_height_range_mm"] = list(self.plane_height_range_mm)
         return d
+
+    def subset(self, prefix_or_names) -> dict:
+        """The settings one stage depends on (its part of the cache key)."""
+        d = self.to_dict()
+        return {k: d[k] for k in d if any(k.startswith(n) for n in prefix_or_names)}
+
+
+_SELECT_KEYS = ("step_deg", "window", "n_bright", "specular_offset_deg", "dark", "saturated", "rotation_rounds")
+_PLANE_KEYS = ("fit_plane", "plane_")
+_SLICE_KEYS = ("black_", "resample")
 
 
 def _layout(board) -> BoardLayout:
@@ -349,7 +363,7 @@ def process_capture(
         timer.add("scan", time.perf_counter() - t0)
         t0 = time.perf_counter()
         selkey = cache.key("select", {"scan": skey, "camera": cam_key, "layout": layout.to_dict(),
-                                      "settings": sdict, "rig": [rig.gantry.start_camera_azimuth_deg,
+                                      "settings": settings.subset(_SELECT_KEYS), "rig": [rig.gantry.start_camera_azimuth_deg,
                                                                  entry.camera_rotation]})
         hit = cache.load(selkey)
         if hit is None:
@@ -370,7 +384,8 @@ def process_capture(
 
     # ---- plane fit
     t0 = time.perf_counter()
-    pkey = cache.key("plane", {"select": [s["selkey"] for s in per_slice], "settings": sdict})
+    pkey = cache.key("plane", {"select": [s["selkey"] for s in per_slice], "settings": settings.subset(_PLANE_KEYS),
+                               "response": rig.camera.response, "crop_mm": rig.board.crop_size_mm})
     hit = cache.load(pkey)
     if not settings.fit_plane:
         plane_fit = {"plane": SamplePlane().to_dict(), "residual": None, "residual_at_zero": None}
@@ -393,9 +408,11 @@ def process_capture(
                 poses.append((s["geo"]["rvec"][i], s["geo"]["tvec"][i]))
         fit = fit_sample_plane(frames, poses, cam.K, cam.dist, extent_mm=rig.board.crop_size_mm,
                                size=settings.plane_fit_size, k=settings.plane_pca_k,
-                               height_range=settings.plane_height_range_mm)
+                               height_range=settings.plane_height_range_mm,
+                               x0=SamplePlane(settings.plane_prior_height_mm), min_gain=settings.plane_min_gain)
         plane_fit = {"plane": fit.plane.to_dict(), "residual": fit.residual,
-                     "residual_at_zero": fit.residual_at_zero, "evaluations": fit.evaluations}
+                     "residual_at_zero": fit.residual_at_zero, "evaluations": fit.evaluations,
+                     "constrained": fit.constrained}
         cache.save(pkey, {}, plane_fit)
     plane = SamplePlane(**plane_fit["plane"])
     timer.add("plane", time.perf_counter() - t0)
@@ -424,7 +441,8 @@ def process_capture(
     for s in tqdm(per_slice, desc="slices: register+compensate", disable=None if progress else True):
         t0 = time.perf_counter()
         entry, spec = s["entry"], specs[s["index"]]
-        rkey = cache.key("slice", {"select": s["selkey"], "plane": plane_fit["plane"], "settings": sdict,
+        rkey = cache.key("slice", {"select": s["selkey"], "plane": plane_fit["plane"],
+                                   "settings": settings.subset(_SLICE_KEYS),
                                    "black": file_fingerprint(capture.black_brdf),
                                    "chart": file_fingerprint(capture.chart), "board": layout.to_dict(),
                                    "crop": [n_px, pitch], "gantry": asdict(rig.gantry),
@@ -468,11 +486,15 @@ def process_capture(
                 Bref = black.image_value(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
             else:
                 Bref = black.image_value(ti, pi, tv, pv)
-            try:
-                K = compensation_factor(bpts[okp], vals[okp], Bref, x_mm, y_mm, degree=settings.black_degree,
-                                        label=f"slice {entry.name} frame {int(sel.frames[i])}")
-            except BtfscanError:
-                raise
+            mb = mt = mc = None
+            if settings.black_beam_model:
+                beam = rig.gantry.led_beam_deg
+                mb = led_irradiance(bp3[okp], L, beam_deg=beam)
+                mt = led_irradiance(np.stack([x_mm, y_mm, plane.z(x_mm, y_mm)], axis=-1), L, beam_deg=beam)
+                mc = led_irradiance(np.column_stack([centres, np.zeros(len(centres))]), L, beam_deg=beam)
+            K = compensation_factor(bpts[okp], vals[okp], Bref, x_mm, y_mm, degree=settings.black_degree,
+                                    label=f"slice {entry.name} frame {int(sel.frames[i])}",
+                                    model_black=mb, model_target=mt)
             crops[i] = crop * K[..., None]
             kscale[i] = float(K[n_px // 2, n_px // 2])
             # chart readings, compensated and divided by cos θi at each patch
@@ -482,7 +504,8 @@ def process_capture(
             cv_ = cv2.remap(lin, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_LINEAR).reshape(len(centres), -1, 3)
             cr = cv2.remap(raw, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_NEAREST).reshape(len(centres), -1, 3)
             ratio = np.asarray(compensation_factor(bpts[okp], vals[okp], Bref, centres[:, 0], centres[:, 1],
-                                                   degree=settings.black_degree), np.float64)
+                                                   degree=settings.black_degree, model_black=mb,
+                                                   model_target=mc), np.float64)
             cos_t = (L[2] - 0.0) / np.linalg.norm(L[None, :] - np.column_stack([centres, np.zeros(len(centres))]),
                                                   axis=1)
             pv_ = cv_.mean(axis=1) * ratio[:, None] / cos_t[:, None]

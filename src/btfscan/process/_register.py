@@ -383,6 +383,7 @@ class PlaneFit:
     residual: float
     residual_at_zero: float
     evaluations: int
+    constrained: bool = True  # False: the stack did not constrain the plane, the prior was kept
 
 
 def fit_sample_plane(
@@ -397,16 +398,20 @@ def fit_sample_plane(
     height_range: tuple[float, float] = (0.0, 1.0),
     tilt_max: float = 0.05,
     x0: SamplePlane | None = None,
+    min_gain: float = 0.05,
 ) -> PlaneFit:
     """Fit height and tilt of the sample plane by the PCA-compression criterion (ACCV 2012).
 
     ``frames`` are gray float32 raw frames (already low-pass filtered by the caller if the fit's
     pitch ``extent_mm/size`` is much coarser than the frames' pixels); ``poses`` their (rvec, tvec).
-    A grid search over the height at zero tilt is followed by Nelder–Mead over (height, tilt_x, tilt_y).
+    A grid search over the height at zero tilt is followed by Nelder–Mead over (height, tilt_x, tilt_y),
+    both within ``height_range`` and ±``tilt_max``. When the best residual is not at least
+    ``min_gain`` (relative) below the residual of the border plane, the stack carries no
+    alignment information (an untextured sample) and the prior ``x0`` is returned instead.
     """
     pitch = extent_mm / size
     x, y = texel_grid_mm(size, pitch)
-    Rs = [cv2.Rodrigues(np.asarray(r, np.float64))[0] for r, _ in poses]
+    rs = [np.asarray(r, np.float64) for r, _ in poses]
     ts = [np.asarray(t, np.float64) for _, t in poses]
     dist_arr = None if dist is None else np.asarray(dist, np.float64)
     n_eval = [0]
@@ -415,16 +420,16 @@ def fit_sample_plane(
         z = -p[0] + p[1] * x + p[2] * y
         pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
         out = np.empty((len(frames), size * size), np.float32)
-        for i, (f, R, t) in enumerate(zip(frames, Rs, ts)):
-            img, _ = cv2.projectPoints(pts, cv2.Rodrigues(R)[0], t, K, dist_arr)
+        for i, (f, r, t) in enumerate(zip(frames, rs, ts)):
+            img, _ = cv2.projectPoints(pts, r, t, K, dist_arr)
             m = img.reshape(size, size, 2).astype(np.float32)
             out[i] = cv2.remap(f, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel()
         return out
 
     def cost(p: NDArray) -> float:
         n_eval[0] += 1
-        if abs(p[1]) > tilt_max or abs(p[2]) > tilt_max:
-            return 1.0 + abs(p[1]) + abs(p[2])
+        if abs(p[1]) > tilt_max or abs(p[2]) > tilt_max or not (height_range[0] <= p[0] <= height_range[1]):
+            return 1.0 + abs(p[1]) + abs(p[2]) + abs(p[0])
         return pca_residual(stack_for(p), k)
 
     start = x0 or SamplePlane()
@@ -436,4 +441,10 @@ def fit_sample_plane(
     r = optimize.minimize(cost, simplex[0], method="Nelder-Mead",
                           options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxiter": 200})
     p = r.x
-    return PlaneFit(SamplePlane(float(p[0]), float(p[1]), float(p[2])), float(r.fun), res0, n_eval[0])
+    best = float(r.fun)
+    # an untextured or featureless sample does not constrain the plane: keep the prior
+    if not (res0 - best > min_gain * max(res0, 1e-12)):
+        prior = x0 or SamplePlane()
+        return PlaneFit(prior, float(cost(np.array([prior.height_mm, prior.tilt_x, prior.tilt_y]))), res0,
+                        n_eval[0], constrained=False)
+    return PlaneFit(SamplePlane(float(p[0]), float(p[1]), float(p[2])), best, res0, n_eval[0])

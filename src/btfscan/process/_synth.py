@@ -209,7 +209,7 @@ def write_synthetic_capture(
     from btfscan.io import default_rig, load_chart, save_rig, write_utia_brdf
     from btfscan.io._capture import Board, Camera, default_chart_path
     from btfscan.io._utia_brdf import UtiaBrdf
-    from btfscan.geometry import SliceKind, SliceSpec
+    from btfscan.process._photometric import led_irradiance
 
     root = Path(root)
     (root / "videos").mkdir(parents=True, exist_ok=True)
@@ -265,10 +265,12 @@ def write_synthetic_capture(
 
             def shade(x, y, rho, z=None):
                 z = np.zeros_like(x) if z is None else z
-                v = L[None, :] - np.stack([x, y, z], axis=-1)
+                P = np.stack([x, y, z], axis=-1)
+                v = L[None, :] - P
                 d2 = np.sum(v * v, axis=-1)
                 cos_t = np.clip(v[:, 2] / np.sqrt(d2), 0, 1)
-                return (expo * (L @ L) / d2 * cos_t)[:, None] * rho
+                E = led_irradiance(P, L, beam_deg=g.led_beam_deg)  # inverse square × Gaussian beam
+                return (expo * E * cos_t)[:, None] * rho
 
             def sample_fn(x, y):
                 return shade(x, y, tex(x, y), plane.z(x, y))

@@ -312,7 +312,7 @@ class MultiplicativePrepared(Prepared):
 
     linear = False
 
-    def __init__(self, d, a, x, stage_b, *, chunk: int = 2048, rel_floor: float = 0.02, max_gain: float = 8.0):
+    def __init__(self, d, a, x, stage_b, *, chunk: int = 1024, rel_floor: float = 0.02, max_gain: float = 8.0):
         self.d, self.a, self.x = (m.astype(np.float32).tocsr() for m in (d, a, x))
         self.b = stage_b.astype(np.float32).tocsr()
         self.n_targets = self.b.shape[0]

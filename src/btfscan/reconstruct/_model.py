@@ -25,14 +25,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
-from btfscan.reconstruct._model_core import evaluate_model, fit_model, parameter_maps
+from btfscan.reconstruct._model_core import csr_scale_add, evaluate_model, fit_model, parameter_maps
 from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, prepare, register_method
 
 #: 8-bit clipping level (SPEC §3: consumer camera) for ``saturation="auto"``.
 CLIP_LEVEL = 0.99
 
-#: Target rows per chunk when adding the interpolated residual (bounds memory).
-_ROW_CHUNK = 729
 
 
 def explained_variance(samples: NDArray, model: NDArray) -> NDArray[np.float32]:
@@ -62,7 +60,7 @@ class ModelPrepared(Prepared):
         robust_scale: float,
         max_iter: int,
         n_starts: int,
-        tol: float = 1e-4,
+        tol: float = 1e-3,
         shrink: str = "r2",
     ):
         self.tol = float(tol)
@@ -130,24 +128,23 @@ class ModelPrepared(Prepared):
         if self.residual is not None:
             m_s = evaluate_model(self.slice_directions, params).reshape(x.shape)
             xf = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+            kappa = None
             if self.shrink == "r2":
                 # trust in the model per texel: out = κ·(model + L·residual) + (1 − κ)·L·samples
-                kappa = explained_variance(xf, m_s)[None, :, :, None]
-                out *= kappa
-                m_s *= kappa
+                kappa = explained_variance(xf, m_s)
+                m_s *= kappa[None, :, :, None]
             res = xf - m_s
+            o = out.reshape(self.n_targets, -1)
             if isinstance(self.residual, LinearPrepared):
-                flat = res.reshape(s, -1)
-                dense = self.residual.dense
-                o = out.reshape(self.n_targets, -1)
-                for t0 in range(0, self.n_targets, _ROW_CHUNK):
-                    t1 = min(t0 + _ROW_CHUNK, self.n_targets)
-                    o[t0:t1] += dense[t0:t1] @ flat
+                # out = κ·model + L·(samples − κ·model_at_samples), sparse and in place
+                scale = None if kappa is None else np.repeat(kappa.reshape(-1), 3)
+                csr_scale_add(self.residual.matrix, res.reshape(s, -1), o, scale)
             else:
+                if kappa is not None:
+                    out *= kappa[None, :, :, None]
                 out += self.residual.apply(res)
             np.maximum(out, 0.0, out=out)
-        np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        return out
+        return out  # finite by construction (sanitised inputs, bounded parameters)
 
     def maps(self, block: Any) -> dict[str, NDArray[np.float32]]:
         x = self._check(block)
@@ -189,9 +186,9 @@ class ModelMethod:
         residual_method: str = "additive",
         saturation: float | str | None = "auto",
         robust_scale: float = 0.1,
-        max_iter: int = 20,
+        max_iter: int = 15,
         n_starts: int = 1,
-        tol: float = 1e-4,
+        tol: float = 1e-3,
         shrink: str = "r2",
         residual_extrapolation: str | None = "constant",
         **residual_options: Any,

@@ -854,6 +854,38 @@ def _evaluate_all(params, geo, out):
                 out[s, t, ch] = v if v > 0.0 else 0.0
 
 
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def _csr_scale_add(indptr, indices, data, X, kappa_out, out):
+    """out[t] = kappa_out · out[t] + Σ_j data[j] · X[indices[j]] over CSR row t (float32, in place).
+
+    X (S, N), out (T, N), kappa_out (N,); parallel over target rows t.
+    """
+    T = out.shape[0]
+    N = out.shape[1]
+    for t in nb.prange(T):
+        row = out[t]
+        for n in range(N):
+            row[n] *= kappa_out[n]
+        for j in range(indptr[t], indptr[t + 1]):
+            a = np.float32(data[j])
+            xr = X[indices[j]]
+            for n in range(N):
+                row[n] += a * xr[n]
+
+
+def csr_scale_add(matrix, X: NDArray[np.float32], out: NDArray[np.float32], scale: NDArray | None = None) -> None:
+    """In place: out = scale · out + matrix @ X for a sparse (T, S) ``matrix``, X (S, N), out (T, N).
+
+    ``scale`` (N,) multiplies each column of ``out`` first (1 if None). Memory-bound and
+    parallel: far cheaper than a dense GEMM for the ~30 nonzeros per row of a linear method.
+    """
+    m = matrix.tocsr()
+    n = out.shape[1]
+    k = np.ones(n, dtype=np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32).reshape(n)
+    _csr_scale_add(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64),
+                   np.ascontiguousarray(X, dtype=np.float32), k, out)
+
+
 # --------------------------------------------------------------------------- public functions
 
 
@@ -889,9 +921,9 @@ def fit_model(
     *,
     saturation: float | None = None,
     robust_scale: float = 0.1,
-    max_iter: int = 20,
+    max_iter: int = 15,
     n_starts: int = 1,
-    tol: float = 1e-4,
+    tol: float = 1e-3,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Fit the model to every texel at once.
 

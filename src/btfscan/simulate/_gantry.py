@@ -115,7 +115,7 @@ def make_rig(settings: GantrySettings) -> Rig:
 
 
 # --------------------------------------------------------------------------------------------
-# per-process state (inherited by forked workers)
+# per-process state (of this process, or of each spawned worker)
 # --------------------------------------------------------------------------------------------
 _STATE: dict[str, Any] = {}
 
@@ -223,6 +223,17 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
     out["frame"] = out["frame"].astype(np.int64)
     out["slice"] = np.full(len(out["frame"]), sl.index, np.int64)
     return out
+
+
+def _init_worker(settings: GantrySettings, rig: Rig, material: str, root: Path, counter) -> None:
+    """Per-process state of a (spawned) render worker, rebuilt from the settings and the seed."""
+    cv2.setNumThreads(1)
+    scene = build_scene(settings, rig)
+    W, H = settings.resolution
+    px_per_mm = settings.focal_px / settings.camera_distance_mm
+    _STATE.update(scene=scene, material=load_material(material, seed=settings.seed), black=black_reference_brdf(),
+                  grid=undistorted_grid(scene.K, scene.dist, W, H),
+                  board=board_textures(scene, min(0.75 / px_per_mm, 0.25)), root=root, counter=counter)
 
 
 def _worker(k: int) -> tuple[int, dict]:
@@ -357,25 +368,26 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
     shutil.copy(default_chart_path(), tmp / "targets" / "chart.toml")
     scene = build_scene(s, rig)
     grid = undistorted_grid(scene.K, scene.dist, W, H)
-    px_per_mm = s.focal_px / s.camera_distance_mm
-    board = board_textures(scene, min(0.75 / px_per_mm, 0.25))
     n_total = s.frames_per_slice * len(rig.slices)
     results: dict[int, dict] = {}
-    counter = mp.get_context("fork").Value("l", 0)
-    _STATE.update(scene=scene, material=mat, black=black, grid=grid, board=board, root=tmp, counter=counter)
+    counter = mp.get_context("spawn").Value("l", 0)
+    workers = max(1, min(int(s.workers), len(rig.slices), os.cpu_count() or 1))
+    if workers == 1:
+        px_per_mm = s.focal_px / s.camera_distance_mm
+        _STATE.update(scene=scene, material=mat, black=black, grid=grid, root=tmp, counter=counter,
+                      board=board_textures(scene, min(0.75 / px_per_mm, 0.25)))
     bar = tqdm(total=n_total, desc=f"simulate {getattr(mat, 'name', material)}", unit="frame",
                disable=None if progress else True)
     try:
-        workers = max(1, min(int(s.workers), len(rig.slices), os.cpu_count() or 1))
         if workers == 1:
             for k in range(len(rig.slices)):
                 results[k] = _worker(k)[1]
                 bar.update(counter.value - bar.n)
         else:
-            # warm the numba kernel once, then fork (workers inherit the compiled code and the state)
-            _warm_kernel(SliceRenderer(scene, mat, black, grid=grid, board=board), scene)
-            # longest slices first is irrelevant (all equal); order by recording
-            with mp.get_context("fork").Pool(workers) as pool:
+            # spawned workers (a forked OpenCV thread pool can deadlock) rebuild the same scene
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker,
+                          initargs=(s, rig, material, tmp, counter)) as pool:
                 pending = pool.imap_unordered(_worker, range(len(rig.slices)))
                 done = 0
                 while done < len(rig.slices):
@@ -415,9 +427,3 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
         out.rmdir()
     os.replace(tmp, out)
     return out
-
-
-def _warm_kernel(renderer: SliceRenderer, scene: Scene) -> None:
-    """Compile (or load from cache) the render kernel in this process before forking."""
-    tex = np.zeros((renderer.s_n, renderer.s_n, 3), np.float32)
-    renderer.render(scene.slices[0], 0, tex, exposure=1.0, shutter=0.0, noise=False)
