@@ -3,7 +3,9 @@
 - ``btfscan reference`` of a 128×128 patch (goal ≤ 60 s on 2 cores);
 - one ``shade`` frame of a 400×400 patch with per-texel light and view
   directions (point light, perspective camera: the virtual gantry's path;
-  goal ≲ 15 ms);
+  goal ≲ 15 ms per frame per core): wall time with numba's threads, and CPU
+  time on one thread of the fast kernel and of the exact reference kernel
+  (timed alternately: their ratio is robust to the load of a shared machine);
 - peak memory (tracemalloc peak of traced allocations, and process RSS).
 """
 
@@ -67,7 +69,9 @@ def run(out_dir: pathlib.Path) -> dict:
             ts.append(time.perf_counter() - t)
         res["shade_400_ms"][name] = {"median": round(1e3 * float(np.median(ts)), 2),
                                       "min": round(1e3 * float(np.min(ts)), 2)}
-    # CPU time of one frame on one thread: less sensitive to other users of the machine
+    # CPU time of one frame on one thread: less sensitive to other users of the machine.
+    # The fast kernel and the exact reference kernel are timed alternately, so that
+    # their ratio holds under a changing load.
     import numba
 
     nthreads = numba.get_num_threads()
@@ -77,14 +81,25 @@ def run(out_dir: pathlib.Path) -> dict:
             m = get_material(name)
             X, Y, wi, wo = _frame_dirs(m, 400)
             buf = np.empty((400, 400, 3), np.float32)
-            ts = []
+            m._shade_frame_exact(wi, wo, X=X, Y=Y)
+            fast, exact = [], []
             for _ in range(5):
                 t = time.process_time()
                 m.shade_frame(wi, wo, X=X, Y=Y, out=buf)
-                ts.append(time.process_time() - t)
-            res["shade_400_ms"][name]["cpu_1thread"] = round(1e3 * float(np.min(ts)), 2)
+                fast.append(time.process_time() - t)
+                t = time.process_time()
+                ref = m._shade_frame_exact(wi, wo, X=X, Y=Y)
+                exact.append(time.process_time() - t)
+            r = res["shade_400_ms"][name]
+            r["cpu_1thread"] = round(1e3 * float(np.min(fast)), 2)
+            r["cpu_1thread_exact_kernel"] = round(1e3 * float(np.min(exact)), 2)
+            r["speedup_vs_exact"] = round(float(np.min(exact) / np.min(fast)), 2)
+            r["mean_abs_diff_rel"] = float(np.mean(np.abs(buf - ref)) / max(float(np.mean(ref)), 1e-12))
     finally:
         numba.set_num_threads(nthreads)
+    cpu = [v["cpu_1thread"] for v in res["shade_400_ms"].values()]
+    res["shade_400_cpu_1thread_ms_mean"] = round(float(np.mean(cpu)), 2)
+    res["gantry_7200_frames_cpu_s_estimate"] = round(7200 * float(np.mean(cpu)) / 1e3, 1)
     med = [v["median"] for v in res["shade_400_ms"].values()]
     res["shade_400_ms_mean_of_medians"] = round(float(np.mean(med)), 2)
     res["gantry_7200_frames_s_estimate"] = round(7200 * float(np.mean(med)) / 1e3, 1)

@@ -249,3 +249,68 @@ def test_write_reference_in_bands_matches_evaluate(tmp_path, monkeypatch):
     idx = [0, 7, 81 * 40 + 33, 6560]
     np.testing.assert_allclose(np.stack([ds.image(n) for n in idx]),
                                m.evaluate(UTIA[idx], size=(10, 8), pitch_mm=0.03), rtol=2e-3, atol=2e-4)
+
+
+def _point_frames(m, size, pitch):
+    """Per-texel light/view directions of a few point lights / perspective cameras:
+    oblique, steep, near-grazing, and one lamp low enough that part of the patch is
+    lit from below the horizon (those texels must read 0)."""
+    X, Y = m.texel_centres(size, pitch_mm=pitch, origin_mm=(0.37, -0.21))
+    P = np.concatenate([np.stack(np.meshgrid(X, Y), -1), np.zeros((size, size, 1))], -1)
+    rigs = [((180.0, 60.0, 260.0), (-120.0, -40.0, 250.0)),
+            ((-20.0, 250.0, 120.0), (30.0, 10.0, 300.0)),
+            ((300.0, -40.0, 40.0), (-200.0, 150.0, 90.0)),
+            ((0.0, 1.0, 0.5), (0.0, -200.0, 60.0))]
+    for lamp, cam in rigs:
+        wi = np.asarray(lamp) - P
+        wo = np.asarray(cam) - P
+        yield X, Y, wi / np.linalg.norm(wi, axis=-1, keepdims=True), wo / np.linalg.norm(wo, axis=-1, keepdims=True)
+    # not normalised, and a camera almost in the plane: its elevation crosses the
+    # march's clamp (v_z = 0.02) and the horizon across the patch
+    wo = np.array([-200.0, 0.0, 0.0]) - P
+    wo[..., 2] = np.linspace(-0.5, 6.0, size)[None, :]
+    yield X, Y, np.array([100.0, 50.0, 80.0]) - P, wo
+
+
+@pytest.mark.parametrize("name", REFERENCE_MATERIALS + ANALYTIC_MATERIALS)
+def test_fast_frame_kernel_matches_the_exact_kernel(name):
+    # the optimised per-frame kernel (the gantry's path) against the straightforward
+    # reference kernel: same model, so differences are float rounding only
+    m = get_material(name)
+    pitch = max(m.period_mm) / 40  # a period and more, finely resolved
+    for X, Y, wi, wo in _point_frames(m, 40, pitch):
+        fast = m.shade_frame(wi, wo, X=X, Y=Y)
+        exact = m._shade_frame_exact(wi, wo, X=X, Y=Y)
+        assert fast.dtype == np.float32 and fast.shape == exact.shape
+        assert np.all(np.isfinite(fast))
+        d = np.abs(fast.astype(np.float64) - exact)
+        assert d.mean() <= 1e-3 * max(exact.mean(), 1e-6), (name, d.mean(), exact.mean())
+        assert np.quantile(d, 0.999) <= 1e-3 * max(exact.max(), 1e-6), name
+        below = (wi[..., 2] <= 0) | (wo[..., 2] <= 0)
+        assert np.all(fast[below] == 0)
+    # the out= buffer is filled in place and returned
+    buf = np.full(fast.shape, np.nan, np.float32)
+    assert m.shade_frame(wi, wo, X=X, Y=Y, out=buf) is buf
+    np.testing.assert_array_equal(buf, fast)
+
+
+def test_fast_kernel_sees_edited_tables():
+    # derived tables of the fast kernel follow the material (svbrdf copy: no march)
+    m = get_material("fabric78")
+    flat = m.svbrdf()
+    X, Y, wi, wo = next(_point_frames(m, 24, 0.05))
+    np.testing.assert_allclose(flat.shade_frame(wi, wo, X=X, Y=Y), flat._shade_frame_exact(wi, wo, X=X, Y=Y),
+                               rtol=1e-4, atol=1e-6)
+    assert np.mean(np.abs(flat.shade_frame(wi, wo, X=X, Y=Y) - m.shade_frame(wi, wo, X=X, Y=Y))) > 1e-3
+
+
+def test_polynomial_atan2_of_the_fast_kernel():
+    from btfscan.materials._fast import _atan2
+
+    ang = np.linspace(-np.pi, np.pi, 2001)
+    for r in (1e-3, 1.0, 7.0):
+        y, x = r * np.sin(ang), r * np.cos(ang)
+        got = np.array([_atan2(a, b) for a, b in zip(y, x)])
+        err = np.angle(np.exp(1j * (got - np.arctan2(y, x))))  # modulo 2π (±π are the same)
+        assert np.abs(err).max() < 2e-5
+    assert _atan2(0.0, 0.0) == 0.0

@@ -22,7 +22,7 @@ from btfscan.process import ProcessSettings, process_capture
 from btfscan.process import _pipeline
 from btfscan.process._synth import write_synthetic_capture
 
-FRAMES = 48  # 7.5° per frame
+FRAMES = 60  # 6° per frame
 SETTINGS = ProcessSettings(window=1, plane_fit_size=48, plane_frames_per_slice=4)
 
 pytestmark = pytest.mark.slow

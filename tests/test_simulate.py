@@ -81,8 +81,9 @@ def _edge_corner(grey, corner, n1, n2):
     """Corner measured from pixels: the two border edges leaving ``corner`` towards the
     (approximate) neighbouring corners are located by the steepest gradient across them, fitted
     by lines and intersected."""
-    from scipy.ndimage import map_coordinates
+    from scipy.ndimage import map_coordinates, spline_filter
 
+    coef = spline_filter(grey, order=3)
     lines = []
     u1, u2 = ((n - corner) / np.linalg.norm(n - corner) for n in (n1, n2))
     sin = abs(u1[0] * u2[1] - u1[1] * u2[0])
@@ -95,7 +96,7 @@ def _edge_corner(grey, corner, n1, n2):
         for s_ in np.arange(s0, s0 + 30, 1.0):
             p = corner + s_ * d
             q = p[None, :] + offs[:, None] * nrm[None, :]
-            prof = map_coordinates(grey, [q[:, 1], q[:, 0]], order=3)
+            prof = map_coordinates(coef, [q[:, 1], q[:, 0]], order=3, prefilter=False)
             g = np.abs(np.gradient(prof))
             k = int(np.clip(np.argmax(g), 1, len(g) - 2))
             den = g[k - 1] - 2 * g[k] + g[k + 1]

@@ -1,22 +1,29 @@
 """Fast per-frame kernel (point light / perspective camera): the gantry's path.
 
-Same model and the same numbers (up to float rounding) as the exact reference
-kernel :func:`btfscan.materials._kernels.shade_frame`, restructured for speed:
+Same model and the same numbers (up to float rounding: mean |Δ| ~1e-7 of the
+mean value, see ``tests/test_materials.py``) as the exact reference kernel
+:func:`btfscan.materials._kernels.shade_frame`, restructured for a scalar CPU
+(this LLVM/CPU combination emits no SIMD gathers, so texels cannot be
+vectorised; the cost is instructions, divider throughput and mispredictions):
 
-- a *compact* attribute table per material: only the channels that vary over
-  the period are interpolated (constant channels, e.g. fibre direction or lobe
-  weights of most materials, are set once per row), so a texel reads 12–18
-  channels instead of 24;
-- everything per texel lives in scalars of one fused, inlined loop body (no
-  attribute array round trip), and derived quantities (tangent frame, glint
-  normal) are only built when the lobe that needs them is active at that texel;
-- the view ray march skips the table lookup at the top of the march unless the
-  first step already hits (it is only needed for that secant), and the other
-  steps above the highest point of the material within reach of the ray are
-  skipped with a coarse max-height map (exact: a ray above every height it can
-  meet cannot hit);
-- the light-azimuth bin of the horizon map comes from a polynomial atan2
-  (|error| < 2e-5 rad, i.e. < 6e-5 of a bin) instead of libm's.
+- two passes per row: the view-ray march (masking / parallax) of every texel
+  first, then attributes, horizon and shading; the march's data-dependent exit
+  no longer stalls the shading, whose texels overlap in the pipeline;
+- short marches (≤ 4 steps: most materials at most views) run every step with
+  selects instead of an exit branch; the lookup at the top of the march is
+  only made when the first step already hits (it only feeds that secant); the
+  second secant picks its bracket by a select (one division);
+- height lookups read one 16-byte record of the four bilinear taps ("quad"
+  table) with unsigned indices (no negative-index wrap-around code);
+- attributes: all 24 channels in float32 by fixed-length contiguous loops
+  (SIMD over channels) instead of a float64 scratch array;
+- horizon: float32 codes with the first azimuth bin repeated at the end (bins
+  a and a + 1 adjacent: one 4-value run per tap), azimuth from a polynomial
+  atan2 (|error| < 2e-5 rad) instead of libm's; saturated shadow steps
+  (fully lit or fully shadowed, most texels) need no square root or division;
+- GGX lobes with Smith G rearranged to one division each (and the fibre
+  tangent built without normalisations: the lobe depends on squares only);
+  unit input directions are not renormalised.
 """
 
 from __future__ import annotations
@@ -30,6 +37,8 @@ from btfscan.materials import _kernels as K
 
 _FM = K._FM
 KT = K.KT
+# marches of at most this many steps run without branches
+_BRANCHLESS_STEPS = 4
 
 
 def build_fast_tables(tab: np.ndarray, hgt: np.ndarray, hor: np.ndarray) -> dict:
@@ -43,7 +52,10 @@ def build_fast_tables(tab: np.ndarray, hgt: np.ndarray, hor: np.ndarray) -> dict
     h_x = np.roll(h, -1, axis=1)
     quad = np.stack([h, h_x, np.roll(h, -1, axis=0), np.roll(h_x, -1, axis=0)], axis=-1)
     ny, nx, na, _ = hor.shape
+    if na & (na - 1):
+        raise ValueError(f"the number of horizon azimuth bins must be a power of two, got {na}")
     horp = np.concatenate([hor, hor[:, :, :1]], axis=2).reshape(ny, nx, 2 * (na + 1))
+    horp = horp.astype(np.float32) * np.float32(1.0 / 65535.0)
     return {"flags": flags, "quad": np.ascontiguousarray(quad), "hor": np.ascontiguousarray(horp)}
 
 
@@ -115,11 +127,16 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
     sigma = prm[0]
     isoft = 1.0 / (2.0 * prm[1])
     isoftb = 1.0 / (2.0 * prm[2])
-    ga = prm[3]
+    soft2 = prm[1] * prm[1]
+    softb2 = prm[2] * prm[2]
+    ga2 = prm[3] * prm[3]
     abins = na / (2.0 * math.pi)
+    dzs = np.empty(maxsteps + 1)  # step heights hr/n
+    dzs[0] = hr
+    for k in range(1, maxsteps + 1):
+        dzs[k] = hr / k
     for r in prange(H):
         t = np.empty(KT, np.float32)
-        hacc = np.empty(4, np.float32)
         QX = np.empty(W)
         QY = np.empty(W)
         py = Y[r]
@@ -134,17 +151,19 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
                 QY[c] = ay
                 continue
             vx, vy, vz = WO[r, c, 0], WO[r, c, 1], WO[r, c, 2]
-            vn = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            vx *= vn
-            vy *= vn
-            vz *= vn
-            vzc = vz if vz >= 0.02 else 0.02
-            sx = vx / vzc
-            sy = vy / vzc
+            # slopes of the ray: scale-free, so v needs no normalisation unless its
+            # z-component has to be clamped (|v| ≥ 0.02 above the surface)
+            v2 = vx * vx + vy * vy + vz * vz
+            if vz > 0.0 and vz * vz >= 0.0004 * v2:
+                ivz = 1.0 / vz
+            else:  # as the reference: normalised vz clamped to 0.02
+                ivz = 50.0 / math.sqrt(v2)
+            sx = vx * ivz
+            sy = vy * ivz
             n = int(hr * math.sqrt(sx * sx + sy * sy) * istep) + 2
             if n > maxsteps:
                 n = maxsteps
-            dz = hr / n
+            dz = dzs[n]
             # cell coordinates of the ray at height z: (ax + z·bx, ay + z·by)
             bx = sx * idx
             by = sy * idy
@@ -152,6 +171,39 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
             qy = ay + hmin * by
             zp = hmax
             fp = 0.0
+            if n <= _BRANCHLESS_STEPS:
+                # short march: all n steps without an exit and selects instead of
+                # branches (no mispredictions; the same first hit and secants)
+                fp = max(hmax - _hq(quad, ax + hmax * bx, ay + hmax * by, mxm, mym), 0.0)
+                found = False
+                zh = hmin
+                fh = -1.0
+                zq = hmin
+                fq = 1.0
+                for k in range(1, n + 1):
+                    z = hmax - k * dz
+                    f = z - _hq(quad, ax + z * bx, ay + z * by, mxm, mym)
+                    hit = (f <= 0.0) & (not found)
+                    zh = z if hit else zh
+                    fh = f if hit else fh
+                    zq = zp if hit else zq
+                    fq = fp if hit else fq
+                    found = found | hit
+                    zp = z
+                    fp = f
+                zm = zq + (zh - zq) * fq / (fq - fh + 1e-30)
+                fm = zm - _hq(quad, ax + zm * bx, ay + zm * by, mxm, mym)
+                # second secant on the side of zm that still brackets the hit
+                above = fm > 0.0
+                z0 = zm if above else zq
+                z1 = zh if above else zm
+                g0 = fm if above else fq
+                g1 = fh if above else fm
+                zr = z0 + (z1 - z0) * g0 / (g0 - g1 + 1e-30)
+                zr = zr if found else hmin
+                QX[c] = ax + zr * bx
+                QY[c] = ay + zr * by
+                continue
             for k in range(1, n + 1):
                 z = hmax - k * dz
                 f = z - _hq(quad, ax + z * bx, ay + z * by, mxm, mym)
@@ -174,16 +226,21 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
             QY[c] = qy
         # pass 2: attributes, horizon and shading at the visible points
         for c in range(W):
+            # unit vectors (the documented input) are used as they are
             lx, ly, lz = WI[r, c, 0], WI[r, c, 1], WI[r, c, 2]
-            ln = 1.0 / math.sqrt(lx * lx + ly * ly + lz * lz)
-            lx *= ln
-            ly *= ln
-            lz *= ln
+            l2 = lx * lx + ly * ly + lz * lz
+            if abs(l2 - 1.0) > 1e-12:
+                ln = 1.0 / math.sqrt(l2)
+                lx *= ln
+                ly *= ln
+                lz *= ln
             vx, vy, vz = WO[r, c, 0], WO[r, c, 1], WO[r, c, 2]
-            vn = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            vx *= vn
-            vy *= vn
-            vz *= vn
+            v2 = vx * vx + vy * vy + vz * vz
+            if abs(v2 - 1.0) > 1e-12:
+                vn = 1.0 / math.sqrt(v2)
+                vx *= vn
+                vy *= vn
+                vz *= vn
             if lz <= 0.0 or vz <= 0.0:
                 out[r, c, 0] = 0.0
                 out[r, c, 1] = 0.0
@@ -221,30 +278,44 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
             a = _atan2(ly, lx) * abins
             fa = math.floor(a)
             wa = a - fa
-            a0 = int(fa) % na
-            o = 2 * a0
+            a0 = int(fa) & (na - 1)  # na is a power of two
+            o = np.uint64(2 * a0)
             h00 = horp[j0, i0]
             h01 = horp[j0, i1]
             h10 = horp[j1, i0]
             h11 = horp[j1, i1]
-            for k in range(4):
-                hacc[k] = (a00 * np.float32(h00[o + k]) + a01 * np.float32(h01[o + k])
-                           + a10 * np.float32(h10[o + k]) + a11 * np.float32(h11[o + k]))
+            o1 = o + one
+            o2 = o1 + one
+            o3 = o2 + one
+            c0 = a00 * h00[o] + a01 * h01[o] + a10 * h10[o] + a11 * h11[o]
+            c1 = a00 * h00[o1] + a01 * h01[o1] + a10 * h10[o1] + a11 * h11[o1]
+            c2 = a00 * h00[o2] + a01 * h01[o2] + a10 * h10[o2] + a11 * h11[o2]
+            c3 = a00 * h00[o3] + a01 * h01[o3] + a10 * h10[o3] + a11 * h11[o3]
             wb = 1.0 - wa
-            s0 = (wb * hacc[0] + wa * hacc[2]) * (1.0 / 65535.0)
-            s1 = (wb * hacc[1] + wa * hacc[3]) * (1.0 / 65535.0)
+            s0 = wb * c0 + wa * c2
+            s1 = wb * c1 + wa * c3
             if s0 > 0.99998:
                 s0 = 0.99998
             if s1 > 0.99998:
                 s1 = 0.99998
-            # horizon tangent τ = t/(1 − t): (lz − r·τ)/√(1 + τ²) = (lz(1 − t) − r·t)/√((1 − t)² + t²)
+            # horizon tangent τ = t/(1 − t): the signed distance of the light above the
+            # horizon, (lz − r·τ)/√(1 + τ²) = (lz(1 − t) − r·t)/√((1 − t)² + t²), through a
+            # soft step of half-width soft; saturated (0 or 1, most texels) without √ or ÷
             rl = math.sqrt(lx * lx + ly * ly)
             u0 = 1.0 - s0
-            d = (lz * u0 - rl * s0) / math.sqrt(u0 * u0 + s0 * s0)
-            s = min(max(0.5 + d * isoft, 0.0), 1.0)
+            e0 = lz * u0 - rl * s0
+            q0 = u0 * u0 + s0 * s0
+            if e0 * e0 >= soft2 * q0:
+                s = 1.0 if e0 > 0.0 else 0.0
+            else:
+                s = min(max(0.5 + e0 / math.sqrt(q0) * isoft, 0.0), 1.0)
             u1 = 1.0 - s1
-            db = (lz * u1 - rl * s1) / math.sqrt(u1 * u1 + s1 * s1)
-            sb = min(max(0.5 + db * isoftb, 0.0), 1.0)
+            e1 = lz * u1 - rl * s1
+            q1 = u1 * u1 + s1 * s1
+            if e1 * e1 >= softb2 * q1:
+                sb = 1.0 if e1 > 0.0 else 0.0
+            else:
+                sb = min(max(0.5 + e1 / math.sqrt(q1) * isoftb, 0.0), 1.0)
             # ---- shading (as _kernels._radiance)
             nxv = t[K.T_N]
             nyv = t[K.T_N + 1]
@@ -273,64 +344,72 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
                 if nv > 1e-4:
                     hN = hx * nxv + hy * nyv + hz * nzv
                     if hN > 0.0:
+                        # GGX lobes with Smith G, rearranged to one division each:
+                        # Λ(w) = (S_w/(w·n) − 1)/2 with S_w = √((w·n)² + X_w), so
+                        # 1 + Λl + Λv = (nv·Sl + nl·Sv)/(2·nl·nv) and
+                        # ks·π·D·G/(4 nv) = ks·π·D·nl/(2·(nv·Sl + nl·Sv))
                         ks1 = t[K.T_KS1]
                         if ks1_on and ks1 > 0.0:
                             at = max(t[K.T_AT], 1e-3)
                             ab = max(t[K.T_AB], 1e-3)
-                            # tangent azimuth ψ from (cos 2ψ, sin 2ψ), projected ⟂ n
+                            # tangent azimuth ψ from (cos 2ψ, sin 2ψ): (r + c, s) ∥ (s, r − c)
+                            # ∥ (cos ψ, sin ψ) up to sign and length (the lobe depends on
+                            # squares only; the length is divided out below)
                             c2 = t[K.T_PSI2]
                             s2 = t[K.T_PSI2 + 1]
                             r2 = math.sqrt(c2 * c2 + s2 * s2)
                             if r2 < 1e-9:
-                                c2, r2 = 1.0, 1.0
-                            c2 /= r2
-                            tx = math.sqrt(max(0.5 * (1.0 + c2), 0.0))
-                            ty = math.sqrt(max(0.5 * (1.0 - c2), 0.0))
-                            if s2 < 0.0:
-                                ty = -ty
+                                c2, s2, r2 = 1.0, 0.0, 1.0
+                            if c2 >= 0.0:
+                                tx = r2 + c2
+                                ty = s2
+                            else:
+                                tx = s2
+                                ty = r2 - c2
                             dd = tx * nxv + ty * nyv
                             tx -= dd * nxv
                             ty -= dd * nyv
                             tz = -dd * nzv
-                            tn = math.sqrt(tx * tx + ty * ty + tz * tz)
-                            if tn < 1e-9:
+                            tn2 = tx * tx + ty * ty + tz * tz
+                            if tn2 < 1e-18 * r2 * r2:  # tangent along the normal
                                 tx, ty, tz = nzv, 0.0, -nxv
-                                tn = math.sqrt(tx * tx + tz * tz) + 1e-30
-                            itn = 1.0 / tn
-                            tx *= itn
-                            ty *= itn
-                            tz *= itn
+                                tn2 = tx * tx + tz * tz + 1e-30
+                            # b = n × t has the length of t (t ⟂ n, |n| = 1)
                             bx_ = nyv * tz - nzv * ty
                             by_ = nzv * tx - nxv * tz
                             bz_ = nxv * ty - nyv * tx
+                            at2 = at * at
+                            ab2 = ab * ab
                             ht = hx * tx + hy * ty + hz * tz
                             hb = hx * bx_ + hy * by_ + hz * bz_
-                            q = ht * ht / (at * at) + hb * hb / (ab * ab) + hN * hN
-                            pd = 1.0 / (at * ab * q * q)
-                            # Smith Λ (nl > 0 and nv > 1e-4 here, so no back-facing case
-                            # beyond the reference's 1e-6 guard)
+                            lt = lx * tx + ly * ty + lz * tz
+                            lb = lx * bx_ + ly * by_ + lz * bz_
+                            vt = vx * tx + vy * ty + vz * tz
+                            vb = vx * bx_ + vy * by_ + vz * bz_
+                            # q·at²·ab²·tn² = ht²·ab² + hb²·at² + hN²·at²·ab²·tn²
+                            hh = hN * hN * at2 * ab2
+                            qq = ht * ht * ab2 + hb * hb * at2 + hh * tn2
+                            sl = math.sqrt(nl * nl * tn2 + at2 * lt * lt + ab2 * lb * lb)  # Sl·tn
+                            sv = math.sqrt(nv * nv * tn2 + at2 * vt * vt + ab2 * vb * vb)  # Sv·tn
+                            # π·D = 1/(at·ab·q²) = at³·ab³·tn⁴/qq²; nv·Sl + nl·Sv = (nv·sl + nl·sv)/tn
+                            tn = math.sqrt(tn2)
+                            pdq = at2 * ab2 * at * ab * tn2 * tn2  # π·D·qq²
                             if nl <= 1e-6:
-                                laml = 1e6
+                                spec += ks1 * pdq / (qq * qq * (1.0 + 1e6 + 0.5 * (sv / (nv * tn) - 1.0)) * 4.0 * nv)
                             else:
-                                wt = lx * tx + ly * ty + lz * tz
-                                wb_ = lx * bx_ + ly * by_ + lz * bz_
-                                laml = _lam((at * at * wt * wt + ab * ab * wb_ * wb_) / (nl * nl))
-                            wt = vx * tx + vy * ty + vz * tz
-                            wb_ = vx * bx_ + vy * by_ + vz * bz_
-                            lamv = _lam((at * at * wt * wt + ab * ab * wb_ * wb_) / (nv * nv))
-                            spec += ks1 * pd / ((1.0 + laml + lamv) * 4.0 * nv)
+                                spec += ks1 * pdq * tn * nl / (2.0 * qq * qq * (nv * sl + nl * sv))
                         ks2 = t[K.T_KS2]
                         if ks2_on and ks2 > 0.0:
                             a2 = max(t[K.T_A2], 1e-3)
                             aa = a2 * a2
-                            q = (1.0 - hN * hN) / aa + hN * hN
-                            pd = 1.0 / (aa * q * q)
+                            qa = (1.0 - hN * hN) + hN * hN * aa  # q·α²
+                            sl = math.sqrt(nl * nl + aa * (1.0 - nl * nl))
+                            sv = math.sqrt(nv * nv + aa * (1.0 - nv * nv))
+                            # π·D = 1/(α²q²) = α²/qa²
                             if nl <= 1e-6:
-                                laml = 1e6
+                                spec += ks2 * aa / (qa * qa * (1.0 + 1e6 + 0.5 * (sv / nv - 1.0)) * 4.0 * nv)
                             else:
-                                laml = _lam(aa * (1.0 - nl * nl) / (nl * nl))
-                            lamv = _lam(aa * (1.0 - nv * nv) / (nv * nv))
-                            spec += ks2 * pd / ((1.0 + laml + lamv) * 4.0 * nv)
+                                spec += ks2 * aa * nl / (2.0 * qa * qa * (nv * sl + nl * sv))
                 if gs_on:
                     gs = t[K.T_GS]
                     if gs > 0.0:
@@ -349,8 +428,8 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
                         if gl > 0.0 and gv > 1e-4:
                             hg = hx * gx + hy * gy + hz * gz
                             if hg > 0.0:
-                                q = (1.0 - hg * hg) / (ga * ga) + hg * hg
-                                spec += gs / (ga * ga * q * q) / (4.0 * gv)
+                                qg = (1.0 - hg * hg) + hg * hg * ga2  # q·α²; π·D = α²/qg²
+                                spec += gs * ga2 / (qg * qg * 4.0 * gv)
             spec *= s
             out[r, c, 0] = t[K.T_ALB] * cd + t[K.T_ABL] * cb + spec
             out[r, c, 1] = t[K.T_ALB + 1] * cd + t[K.T_ABL + 1] * cb + spec

@@ -24,6 +24,7 @@ TARGETS = {
     "height_error_mm": 0.05,
     "exposure_residual_pct": 2.0,
     "delta_e2000_mean": 2.0,
+    "psnr_gap_db": 1.5,
 }
 
 
@@ -118,14 +119,17 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
 
 
 _HEADER = ["| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
-           "θi RMS ° (rig) | process s |", "|---|---|---|---|---|---|---|---|---|"]
-_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 90 (full size) |"
+           "θi RMS ° (rig) | PSNR gap dB (sparse − process) | process s |", "|---|---|---|---|---|---|---|---|---|---|"]
+_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 1.5 | ≤ 90 (full size) |"
 
 
 def format_row(name: str, r: dict) -> str:
     return (f"| {name} | {r['theta_v_rms_deg']:.3f} | {r['phi_v_rms_deg']:.3f} | {r['corner_rms_px']:.2f} | "
             f"{r['height_error_mm']:.3f} | {r['exposure_residual_pct']:.2f} | {r['delta_e2000_mean']:.2f} | "
-            f"{r['theta_i_rms_deg']:.2f} | {r['stage_times_s'].get('total', float('nan')):.1f} |")
+            f"{r['theta_i_rms_deg']:.2f} | "
+            + (f"{r['psnr_gap_db']:.2f} ({r['psnr_sparse_db']:.1f} vs {r['psnr_process_db']:.1f})" if "psnr_gap_db" in r
+               else "–")
+            + f" | {r['stage_times_s'].get('total', float('nan')):.1f} |")
 
 
 def format_table(results: dict[str, dict], *, command: str) -> str:
@@ -182,7 +186,7 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     ds = open_imageset(slices_path, kind="slices")
     c = (np.arange(n) + 0.5 - n / 2) * pitch  # reference texel centres (mm)
     u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
-    v = -c / ds.pixel_pitch_mm + ds.height / 2 - 0.5
+    v = c / ds.pixel_pitch_mm + ds.height / 2 - 0.5  # row r at y = −c_r (row 0 at max y)
     mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
     imgs = np.stack([cv2.remap(ds.image(k), mx, my, cv2.INTER_LINEAR) for k in range(ds.n_images)])
     small = write_imageset(work / "processed-small.zarr", imgs, ds.directions, kind="slices", sampling="slices",

@@ -39,6 +39,9 @@ def register(subparsers) -> None:
     a.add_argument("--slices", required=True, help="the slice set processed from it")
     a.add_argument("--docs", default=None, help="markdown file to (re)write the accuracy table into")
     a.add_argument("--name", default=None, help="row label (default: the capture folder's name)")
+    a.add_argument("--end-to-end", default=None, metavar="WORK_DIR",
+                   help="also reconstruct process(simulate(M)) and sparse(M) and compare their PSNR against "
+                   "truth/reference.zarr (needs a fine reference: simulate --truth-size >= 48)")
     a.set_defaults(func=_accuracy)
 
 
@@ -60,11 +63,15 @@ def _accuracy(args: argparse.Namespace) -> int:
     from btfscan.process._accuracy import TARGETS, accuracy, write_docs_table
 
     r = accuracy(args.capture, args.slices)
+    if args.end_to_end:
+        from btfscan.process._accuracy import end_to_end
+
+        r.update(end_to_end(args.capture, args.slices, args.end_to_end))
     print(json.dumps(r, indent=1))
     if args.docs:
         name = args.name or Path(args.capture).name
         write_docs_table(args.docs, name, r, command="btfscan process-accuracy CAPTURE --slices SLICES --docs DOCS")
-    failed = [k for k, lim in TARGETS.items() if not (r.get(k, float("nan")) <= lim)]
+    failed = [k for k, lim in TARGETS.items() if k in r and not (r[k] <= lim)]
     if failed:
         print("above target: " + ", ".join(failed))
     return 0

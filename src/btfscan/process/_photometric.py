@@ -30,7 +30,12 @@ def linearize(img: NDArray, response: str = "srgb") -> NDArray[np.float32]:
     (1.0, 0.2159)
     """
     lut = _lut(response)
-    return lut[np.asarray(img, dtype=np.uint8)]
+    a = np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
+    if a.ndim in (2, 3) and a.size and (a.ndim == 2 or a.shape[-1] <= 4):
+        import cv2
+
+        return cv2.LUT(a, lut)  # multithreaded table look-up, float32 out
+    return lut[a]
 
 
 _LUTS: dict[str, NDArray] = {}
@@ -167,7 +172,7 @@ def resample_azimuth(
     apply the same interpolation to other per-frame data.
 
     >>> imgs = np.arange(4, dtype=np.float32)[:, None] * np.ones((4, 2), np.float32)
-    >>> out, *_ = resample_azimuth(imgs, [0, 90, 180, 270], [45, 315])
+    >>> out, *_ = resample_azimuth(imgs, [0, 90, 180, 270], [45, 315], max_gap_deg=90)
     >>> out[:, 0].tolist()
     [0.5, 1.5]
     """

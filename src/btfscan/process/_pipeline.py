@@ -228,7 +228,7 @@ def _measure_frames(path, frames, cam, und, layout, label, progress) -> dict[int
         return out
     imgs = decode_frames(path, frames, progress=progress, label=label)
     for k, img in zip(frames, imgs):
-        g = cv2.cvtColor(und(img), cv2.COLOR_RGB2GRAY)
+        g = und(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
         try:
             det = detect_border(g, layout, cam.K, label=f"{label} frame {k}")
         except BtfscanError as exc:

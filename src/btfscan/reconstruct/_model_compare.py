@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan.evaluate._evaluate import GROUPS, elevation_group
-from btfscan.evaluate._metrics import psnr_from_mse
+from btfscan.evaluate._metrics import image_errors, psnr_from_mse
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, btf_directions, rig_slices
 from btfscan.reconstruct._registry import prepare
 
@@ -52,14 +52,18 @@ def material_samples(
 
 
 def score(ref: NDArray, rec: NDArray, targets: NDArray | None = None) -> dict[str, float]:
-    """Linear PSNR (mean over images of per-image PSNR, peak 1) overall and per elevation group."""
+    """PSNR (linear and sRGB: mean over images of per-image PSNR, peak 1) and SSIM, overall and
+    per elevation group, as ``btfscan evaluate`` defines them."""
     t = btf_directions() if targets is None else targets
-    mse = np.mean((np.asarray(rec, np.float64) - np.asarray(ref, np.float64)) ** 2, axis=(1, 2, 3))
-    p = psnr_from_mse(mse)
-    out = {"psnr_linear_db": float(np.mean(p))}
+    mse_s, mse_l, ssim = image_errors(np.asarray(ref, np.float32), np.asarray(rec, np.float32), ssim=True)
+    p_l = psnr_from_mse(mse_l)
+    p_s = psnr_from_mse(mse_s)
+    out = {"psnr_linear_db": float(np.mean(p_l)), "psnr_db": float(np.mean(p_s)), "ssim": float(np.mean(ssim))}
     g = elevation_group(t[:, 0], t[:, 2])
     for k, name in enumerate(GROUPS):
-        out[f"psnr_linear_{name}_db"] = float(np.mean(p[g == k])) if np.any(g == k) else float("nan")
+        sel = g == k
+        out[f"psnr_linear_{name}_db"] = float(np.mean(p_l[sel])) if np.any(sel) else float("nan")
+        out[f"psnr_{name}_db"] = float(np.mean(p_s[sel])) if np.any(sel) else float("nan")
     return out
 
 
@@ -106,3 +110,74 @@ def compare_materials(
         out[n] = compare_methods(samples, ref, directions=dirs, slice_index=idx, slices=slices, methods=methods,
                                  cosine=cosine)
     return out
+
+
+def population_samples(*, count_per_kind: int = 8, seed: int = 3, arm_offset: float = DEFAULT_ARM_OFFSET_DEG):
+    """The analytic population as a (S, kinds, count, 3) "image" set, its geometry and reference."""
+    from btfscan.reconstruct._model_population import KINDS, evaluate_population, population, rig_sample_directions
+
+    dirs, idx = rig_sample_directions(arm_offset=arm_offset)
+    pop = population(count_per_kind, seed=seed)
+    x = evaluate_population(pop, dirs).reshape(len(dirs), len(KINDS), count_per_kind, 3)
+    ref = evaluate_population(pop, btf_directions()).reshape(-1, len(KINDS), count_per_kind, 3)
+    return x, dirs, idx, rig_slices(arm_offset=arm_offset), ref
+
+
+COMPARE_METHODS: tuple[tuple[str, str, dict], ...] = (
+    ("isotropic", "isotropic", {}),
+    ("additive", "additive", {}),
+    ("multiplicative", "multiplicative", {}),
+    ("model", "model", {}),
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Rerunnable comparison (issue 5 item 3): ``python -m btfscan.reconstruct._model_compare``."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="Compare reconstruction methods against exact references.")
+    ap.add_argument("--size", type=int, default=12, help="texel crop side of each material (default 12)")
+    ap.add_argument("--alpha", type=float, nargs="+", default=[90.0, 120.0, 180.0], help="arm offsets α (degrees)")
+    ap.add_argument("--materials", nargs="*", default=None, help="material names (default: the seven textured ones)")
+    ap.add_argument("--no-population", action="store_true", help="skip the analytic population")
+    ap.add_argument("--out", default=None, help="write the full results as JSON here")
+    args = ap.parse_args(argv)
+    from btfscan.materials import get_material, list_materials
+
+    names = args.materials or [n for n, d in list_materials() if not d.startswith("analytic")]
+    methods = [(f"{lab}{'+cos' if cos else ''}", m, o, cos) for lab, m, o in COMPARE_METHODS for cos in (False, True)]
+    results: dict = {}
+    for alpha in args.alpha:
+        sets = {}
+        for n in names:
+            s, d, k, sl, ref = material_samples(get_material(n), size=args.size, arm_offset=alpha)
+            sets[n] = (s, d, k, sl, ref)
+        if not args.no_population:
+            sets["population"] = population_samples(arm_offset=alpha)
+        for n, (s, d, k, sl, ref) in sets.items():
+            row = {}
+            for lab, m, o, cos in methods:
+                row[lab] = compare_methods(s, ref, directions=d, slice_index=k, slices=sl, methods=[(lab, m, o)],
+                                           cosine=cos)[lab]
+            results.setdefault(f"alpha_{alpha:g}", {})[n] = row
+            print(f"α={alpha:g} {n:12s} " + " ".join(f"{lab}:{v['psnr_linear_db']:.2f}" for lab, v in row.items()),
+                  flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=1)
+    # markdown summary: linear PSNR / sRGB PSNR / SSIM, mean over the materials, per α and method
+    print("\n| α | method | PSNR lin | PSNR sRGB | SSIM | lin measured | lin interpolated | lin extrapolated |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for akey, per in results.items():
+        mats = [n for n in per if n != "population"]
+        for lab, *_ in methods:
+            vals = {q: float(np.mean([per[n][lab][q] for n in mats])) for q in per[mats[0]][lab] if q != "cpu_seconds"}
+            print(f"| {akey[6:]} | {lab} | {vals['psnr_linear_db']:.2f} | {vals['psnr_db']:.2f} | {vals['ssim']:.3f} | "
+                  f"{vals['psnr_linear_measured_db']:.2f} | {vals['psnr_linear_interpolated_db']:.2f} | "
+                  f"{vals['psnr_linear_extrapolated_db']:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -58,8 +58,10 @@ PARAM_NAMES: tuple[str, ...] = (
 N_NONLINEAR = 7
 N_PARAMS = 16
 
-#: Bounds of the nonlinear parameters (ψ is periodic and unbounded).
-LOWER = np.array([-0.8, -0.8, -1e9, math.log(0.01), math.log(0.01), 0.02, math.log(0.02)])
+#: Bounds of the nonlinear parameters (ψ is periodic and unbounded). Roughness ≥ 0.05: the
+#: rig samples azimuth in 15° steps, a narrower lobe is not resolved and fitting one to a
+#: glint extrapolates it as a spurious highlight (sandpaper01 at α = 180°: +2.5 dB).
+LOWER = np.array([-0.8, -0.8, -1e9, math.log(0.05), math.log(0.05), 0.02, math.log(0.02)])
 UPPER = np.array([0.8, 0.8, 1e9, math.log(1.0), math.log(1.0), 1.0, math.log(2.0)])
 
 _INV_PI = 1.0 / math.pi

@@ -325,7 +325,7 @@ def _truth_toml(scene: Scene, material, calib_poses, reference: str | None, elap
         "led_colour": list(map(float, s.led_colour)),
         "auto_exposure_target": _auto_exposure_target(s),
         "reference": reference or "",
-        "reference_pitch_mm": scene.rig.board.crop_size_mm / s.truth_size,
+        "reference_pitch_mm": scene.rig.board.crop_size_mm / s.truth_size if s.truth_size else 0.0,
         "render_seconds": elapsed,
         "settings": settings,
         "slices": [{"name": sl.entry.name, "speed_deg_s": sl.speed_deg_s, "start_phi_v_deg": sl.start_phi_v,
