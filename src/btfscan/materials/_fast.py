@@ -137,6 +137,7 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
         dzs[k] = hr / k
     for r in prange(H):
         t = np.empty(KT, np.float32)
+        hacc = np.empty(4, np.float32)
         QX = np.empty(W)
         QY = np.empty(W)
         py = Y[r]
@@ -284,16 +285,12 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
             h01 = horp[j0, i1]
             h10 = horp[j1, i0]
             h11 = horp[j1, i1]
-            o1 = o + one
-            o2 = o1 + one
-            o3 = o2 + one
-            c0 = a00 * h00[o] + a01 * h01[o] + a10 * h10[o] + a11 * h11[o]
-            c1 = a00 * h00[o1] + a01 * h01[o1] + a10 * h10[o1] + a11 * h11[o1]
-            c2 = a00 * h00[o2] + a01 * h01[o2] + a10 * h10[o2] + a11 * h11[o2]
-            c3 = a00 * h00[o3] + a01 * h01[o3] + a10 * h10[o3] + a11 * h11[o3]
+            for k in range(4):
+                ok = o + np.uint64(k)
+                hacc[k] = a00 * h00[ok] + a01 * h01[ok] + a10 * h10[ok] + a11 * h11[ok]
             wb = 1.0 - wa
-            s0 = wb * c0 + wa * c2
-            s1 = wb * c1 + wa * c3
+            s0 = wb * hacc[0] + wa * hacc[2]
+            s1 = wb * hacc[1] + wa * hacc[3]
             if s0 > 0.99998:
                 s0 = 0.99998
             if s1 > 0.99998:

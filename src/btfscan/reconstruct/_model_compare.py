@@ -13,6 +13,7 @@ extrapolated).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 
 from btfscan.evaluate._evaluate import GROUPS, elevation_group
 from btfscan.evaluate._metrics import image_errors, psnr_from_mse
-from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, btf_directions, rig_slices
+from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, MEASURED_ELEVATIONS_DEG, btf_directions, rig_slices
 from btfscan.reconstruct._registry import prepare
 
 #: (label, method, options) rows of the default comparison.
@@ -35,31 +36,89 @@ DEFAULT_METHODS: tuple[tuple[str, str, dict], ...] = (
 
 
 def material_samples(
-    material: Any, *, size: int, arm_offset: float = DEFAULT_ARM_OFFSET_DEG, reference: bool = True
+    material: Any,
+    *,
+    size: int,
+    arm_offset: float = DEFAULT_ARM_OFFSET_DEG,
+    reference: bool = True,
+    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
 ) -> tuple:
     """Sparse samples (S, size, size, 3), directions, slice index, slices and the dense reference
     (6561, size, size, 3), or None without ``reference``."""
+    (s, d, k, sl), = material_sample_sets(material, size=size, arm_offsets=[arm_offset], elevations=elevations)
+    ref = np.asarray(material.evaluate(btf_directions(), size=int(size)), dtype=np.float32) if reference else None
+    return s, d, k, sl, ref
+
+
+def material_sample_sets(
+    material: Any,
+    *,
+    size: int,
+    arm_offsets: Sequence[float],
+    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
+) -> list[tuple]:
+    """[(samples, directions, slice_index, slices)] for several arm offsets at once, exactly as
+    ``btfscan sparse`` takes them from a material, with one batched brightness scan.
+
+    The camera (view) directions of a slice do not depend on α, and a material shades all
+    lights of one view together, so scanning every α in one call costs little more than one α.
+    """
     from btfscan.simulate._sparse import _MaterialSource, choose_azimuths, slice_directions
 
-    slices = rig_slices(arm_offset=float(arm_offset))
+    alphas = [float(a) for a in arm_offsets]
+    el = (float(elevations[0]), float(elevations[1]))
+    per = [rig_slices(arm_offset=a, elevations=el) for a in alphas]
     src = _MaterialSource(material, int(size), 0.0747, getattr(material, "name", "material"))
     scan = np.arange(360.0)
-    bright = src.brightness(np.concatenate([s.directions(scan) for s in slices])).reshape(len(slices), 360)
-    dirs, idx = slice_directions(slices, [choose_azimuths(b) for b in bright])
-    samples = np.asarray(material.evaluate(dirs, size=int(size)), dtype=np.float32)
-    ref = np.asarray(material.evaluate(btf_directions(), size=int(size)), dtype=np.float32) if reference else None
-    return samples, dirs, idx, slices, ref
+    # (slice, φv, α, 4), view-major so that each evaluation chunk shares its views across α
+    d = np.stack([np.stack([s.directions(scan) for s in sl], axis=0) for sl in per], axis=2)
+    n_s, n_a = d.shape[0], d.shape[2]
+    bright = src.brightness(d.reshape(-1, 4)).reshape(n_s, 360, n_a)
+    geo = []
+    for j, sl in enumerate(per):
+        dirs, idx = slice_directions(sl, [choose_azimuths(bright[i, :, j]) for i in range(n_s)])
+        geo.append((dirs, idx, sl))
+    allx = np.asarray(material.evaluate(np.concatenate([g[0] for g in geo]), size=int(size)), dtype=np.float32)
+    out, o = [], 0
+    for dirs, idx, sl in geo:
+        out.append((allx[o : o + len(dirs)], dirs, idx, sl))
+        o += len(dirs)
+    return out
 
 
-def score(ref: NDArray, rec: NDArray, targets: NDArray | None = None) -> dict[str, float]:
+def groups_of(targets: NDArray, elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG) -> NDArray:
+    """Elevation group per target (0 measured, 1 interpolated, 2 extrapolated) as ``btfscan evaluate``
+    defines them, for the rig's measured ``elevations`` (the evaluator's own rule at the default)."""
+    el = (float(elevations[0]), float(elevations[1]))
+    if np.allclose(sorted(el), sorted(MEASURED_ELEVATIONS_DEG)):
+        return elevation_group(targets[:, 0], targets[:, 2])
+    lo, hi, tol = min(el), max(el), 1e-3
+    ti, tv = targets[:, 0], targets[:, 2]
+    meas = lambda t: np.any(np.abs(t[:, None] - np.asarray(el)[None, :]) < tol, axis=1)  # noqa: E731
+    inside = (ti >= lo - tol) & (ti <= hi + tol) & (tv >= lo - tol) & (tv <= hi + tol)
+    g = np.full(ti.shape, 2, dtype=np.int64)
+    g[inside] = 1
+    g[meas(ti) & meas(tv)] = 0
+    return g
+
+
+def score(
+    ref: NDArray,
+    rec: NDArray,
+    targets: NDArray | None = None,
+    *,
+    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
+    ssim: bool = True,
+) -> dict[str, float]:
     """PSNR (linear and sRGB: mean over images of per-image PSNR, peak 1) and SSIM, overall and
     per elevation group, as ``btfscan evaluate`` defines them."""
     t = btf_directions() if targets is None else targets
-    mse_s, mse_l, ssim = image_errors(np.asarray(ref, np.float32), np.asarray(rec, np.float32), ssim=True)
+    mse_s, mse_l, ss = image_errors(np.asarray(ref, np.float32), np.asarray(rec, np.float32), ssim=ssim)
     p_l = psnr_from_mse(mse_l)
     p_s = psnr_from_mse(mse_s)
-    out = {"psnr_linear_db": float(np.mean(p_l)), "psnr_db": float(np.mean(p_s)), "ssim": float(np.mean(ssim))}
-    g = elevation_group(t[:, 0], t[:, 2])
+    out = {"psnr_linear_db": float(np.mean(p_l)), "psnr_db": float(np.mean(p_s)),
+           "ssim": float(np.mean(ss)) if ssim else float("nan")}
+    g = groups_of(t, elevations)
     for k, name in enumerate(GROUPS):
         sel = g == k
         out[f"psnr_linear_{name}_db"] = float(np.mean(p_l[sel])) if np.any(sel) else float("nan")
@@ -131,53 +190,145 @@ COMPARE_METHODS: tuple[tuple[str, str, dict], ...] = (
 )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Rerunnable comparison (issue 5 item 3): ``python -m btfscan.reconstruct._model_compare``."""
-    import argparse
-    import json
+#: Materials the ``model`` method's settings were tuned on (residual extrapolation, R² blend, roughness
+#: bound, robust scale; docs/model.md). The other reference materials are reported as held out.
+TUNED_MATERIALS: tuple[str, ...] = ("fabric03", "fabric38", "leather01")
 
-    ap = argparse.ArgumentParser(description="Compare reconstruction methods against exact references.")
-    ap.add_argument("--size", type=int, default=12, help="texel crop side of each material (default 12)")
-    ap.add_argument("--alpha", type=float, nargs="+", default=[90.0, 120.0, 180.0], help="arm offsets α (degrees)")
-    ap.add_argument("--materials", nargs="*", default=None, help="material names (default: the seven textured ones)")
-    ap.add_argument("--no-population", action="store_true", help="skip the analytic population")
-    ap.add_argument("--out", default=None, help="write the full results as JSON here")
-    args = ap.parse_args(argv)
+#: Markers delimiting the generated comparison in a Markdown file (``--out docs/model.md``).
+BEGIN_MARK = "<!-- compare-methods:begin (generated by btfscan compare-methods) -->"
+END_MARK = "<!-- compare-methods:end -->"
+
+
+def run_comparison(
+    materials: Sequence[str] | None = None,
+    *,
+    size: int = 12,
+    alphas: Sequence[float] = (90.0, 120.0, 180.0),
+    population: bool = True,
+    methods: Sequence[tuple[str, str, dict]] = COMPARE_METHODS,
+    cosine: Sequence[bool] = (False, True),
+    seed: int = 0,
+    log=None,
+) -> dict[str, Any]:
+    """Every method (with and without cosine handling) on every material and the analytic population at
+    every α, scored against the exact reference: {"settings", "results": {"alpha_A": {set: {label: scores}}}}.
+    """
     from btfscan.materials import get_material, list_materials
+    from btfscan.reconstruct._design import _check
 
-    names = args.materials or [n for n, d in list_materials() if not d.startswith("analytic")]
-    methods = [(f"{lab}{'+cos' if cos else ''}", m, o, cos) for lab, m, o in COMPARE_METHODS for cos in (False, True)]
-    results: dict = {}
-    for alpha in args.alpha:
-        sets = {}
-        for n in names:
-            s, d, k, sl, ref = material_samples(get_material(n), size=args.size, arm_offset=alpha)
-            sets[n] = (s, d, k, sl, ref)
-        if not args.no_population:
-            sets["population"] = population_samples(arm_offset=alpha)
-        for n, (s, d, k, sl, ref) in sets.items():
-            row = {}
-            for lab, m, o, cos in methods:
-                row[lab] = compare_methods(s, ref, directions=d, slice_index=k, slices=sl, methods=[(lab, m, o)],
-                                           cosine=cos)[lab]
-            results.setdefault(f"alpha_{alpha:g}", {})[n] = row
-            print(f"α={alpha:g} {n:12s} " + " ".join(f"{lab}:{v['psnr_linear_db']:.2f}" for lab, v in row.items()),
-                  flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=1)
-    # markdown summary: linear PSNR / sRGB PSNR / SSIM, mean over the materials, per α and method
-    print("\n| α | method | PSNR lin | PSNR sRGB | SSIM | lin measured | lin interpolated | lin extrapolated |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    names = list(materials) if materials else [n for n, d in list_materials() if not d.startswith("analytic")]
+    al, _, names, _ = _check(alphas, [MEASURED_ELEVATIONS_DEG], names, [m for _, m, _ in methods], size)
+    rows = [(f"{lab}{'+cos' if c else ''}", m, o, c) for lab, m, o in methods for c in cosine]
+    results: dict[str, dict] = {f"alpha_{a:g}": {} for a in al}
+    t0 = time.perf_counter()
+
+    def run_set(akey, n, s, d, k, sl, ref):
+        row = {}
+        for lab, m, o, c in rows:
+            row[lab] = compare_methods(s, ref, directions=d, slice_index=k, slices=sl, methods=[(lab, m, o)],
+                                       cosine=c)[lab]
+        results[akey][n] = row
+        if log:
+            log(f"α={akey[6:]} {n:12s} " + " ".join(f"{lb}:{v['psnr_linear_db']:.2f}" for lb, v in row.items())
+                + f"  ({time.perf_counter() - t0:.0f} s)")
+
+    for n in names:
+        mat = get_material(n, seed=seed)
+        ref = np.asarray(mat.evaluate(btf_directions(), size=int(size)), dtype=np.float32)
+        for a, (s, d, k, sl) in zip(al, material_sample_sets(mat, size=int(size), arm_offsets=al)):
+            run_set(f"alpha_{a:g}", n, s, d, k, sl, ref)
+    if population:
+        for a in al:
+            run_set(f"alpha_{a:g}", "population", *population_samples(arm_offset=a))
+    return {"settings": {"materials": names, "tuned": [n for n in names if n in TUNED_MATERIALS],
+                         "held_out": [n for n in names if n not in TUNED_MATERIALS], "size": int(size),
+                         "alphas": al, "population": bool(population), "labels": [r[0] for r in rows],
+                         "seed": int(seed)},
+            "results": results, "seconds": time.perf_counter() - t0}
+
+
+def _mean(per: dict, names: Sequence[str], lab: str, q: str) -> float:
+    v = [per[n][lab][q] for n in names if n in per]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def comparison_markdown(res: dict[str, Any]) -> str:
+    """Summary table (tuned / held-out / population), and the cases where ``model`` loses."""
+    st, results = res["settings"], res["results"]
+    tuned, held = st["tuned"], st["held_out"]
+    f = lambda v, n=2: "–" if not math.isfinite(v) else f"{v:.{n}f}"  # noqa: E731
+    out = [f"Materials tuned on: {', '.join(tuned) or '(none)'}; held out: {', '.join(held) or '(none)'}. "
+           f"{st['size']}×{st['size']} texels; means over materials of the mean-over-images PSNR; "
+           "SSIM on sRGB; groups of `btfscan evaluate` (measured, interpolated, extrapolated).", "",
+           "| α | method | tuned lin | held-out lin | held-out sRGB | held-out SSIM | held-out lin meas. | "
+           "held-out lin interp. | held-out lin extrap. | all 7 lin | all 7 sRGB | population lin |",
+           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for akey, per in results.items():
-        mats = [n for n in per if n != "population"]
-        for lab, *_ in methods:
-            vals = {q: float(np.mean([per[n][lab][q] for n in mats])) for q in per[mats[0]][lab] if q != "cpu_seconds"}
-            print(f"| {akey[6:]} | {lab} | {vals['psnr_linear_db']:.2f} | {vals['psnr_db']:.2f} | {vals['ssim']:.3f} | "
-                  f"{vals['psnr_linear_measured_db']:.2f} | {vals['psnr_linear_interpolated_db']:.2f} | "
-                  f"{vals['psnr_linear_extrapolated_db']:.2f} |")
-    return 0
+        for lab in st["labels"]:
+            pop = per.get("population", {}).get(lab, {}).get("psnr_linear_db", float("nan"))
+            out.append(
+                f"| {akey[6:]} | {lab} | {f(_mean(per, tuned, lab, 'psnr_linear_db'))} | "
+                f"{f(_mean(per, held, lab, 'psnr_linear_db'))} | {f(_mean(per, held, lab, 'psnr_db'))} | "
+                f"{f(_mean(per, held, lab, 'ssim'), 3)} | {f(_mean(per, held, lab, 'psnr_linear_measured_db'))} | "
+                f"{f(_mean(per, held, lab, 'psnr_linear_interpolated_db'))} | "
+                f"{f(_mean(per, held, lab, 'psnr_linear_extrapolated_db'))} | "
+                f"{f(_mean(per, st['materials'], lab, 'psnr_linear_db'))} | "
+                f"{f(_mean(per, st['materials'], lab, 'psnr_db'))} | {f(pop)} |")
+    # per-material linear PSNR
+    sets = list(st["materials"]) + (["population"] if st["population"] else [])
+    out += ["", "Linear PSNR per material (* = tuned on):", "",
+            "| α | method | " + " | ".join(n + ("*" if n in tuned else "") for n in sets) + " |",
+            "|---|---|" + "---:|" * len(sets)]
+    for akey, per in results.items():
+        for lab in st["labels"]:
+            out.append(f"| {akey[6:]} | {lab} | " + " | ".join(f(per[n][lab]["psnr_linear_db"]) for n in sets) + " |")
+    # where model loses
+    worse = []
+    for akey, per in results.items():
+        for c in ("", "+cos"):
+            mlab = f"model{c}"
+            if mlab not in st["labels"]:
+                continue
+            linear = [lb for lb in st["labels"] if lb.endswith(c) and not lb.startswith("model")
+                      and (c or "+cos" not in lb)]
+            for n in sets:
+                for q, qn in (("psnr_linear_db", "linear"), ("psnr_db", "sRGB"), ("ssim", "SSIM")):
+                    mv = per[n][mlab][q]
+                    best = max(linear, key=lambda lb: per[n][lb][q], default=None)
+                    if best is not None and per[n][best][q] > mv + (0.005 if q == "ssim" else 0.05):
+                        d = per[n][best][q] - mv
+                        worse.append(f"- α = {akey[6:]}°, {n}{' (held out)' if n in held else ''}: {mlab} "
+                                     f"{qn} {f(mv, 3 if q == 'ssim' else 2)} < {best} "
+                                     f"{f(per[n][best][q], 3 if q == 'ssim' else 2)} (−{f(d, 3 if q == 'ssim' else 2)})")
+    out += ["", "Where `model` is worse than the best linear method with the same cosine setting "
+            "(by > 0.05 dB or > 0.005 SSIM):", ""] + (worse or ["- nowhere"])
+    return "\n".join(out) + "\n"
+
+
+def update_markdown(path, body: str, *, heading: str = "### Generated comparison (`btfscan compare-methods`)",
+                    command: str | None = None) -> None:
+    """Replace the generated block between :data:`BEGIN_MARK` and :data:`END_MARK` in ``path`` (append a
+    new section with ``heading`` when the markers are absent)."""
+    from pathlib import Path
+
+    p = Path(path)
+    text = p.read_text() if p.exists() else ""
+    block = BEGIN_MARK + "\n\n" + (f"    {command}\n\n" if command else "") + body + "\n" + END_MARK
+    if BEGIN_MARK in text and END_MARK in text:
+        a = text.index(BEGIN_MARK)
+        b = text.index(END_MARK) + len(END_MARK)
+        text = text[:a] + block + text[b:]
+    else:
+        text = text.rstrip("\n") + f"\n\n{heading}\n\n" + block + "\n"
+    p.write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Same as ``btfscan compare-methods``."""
+    from btfscan.cli import main as cli_main
+
+    return cli_main(["compare-methods", *(argv or [])])
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(__import__("sys").argv[1:]))

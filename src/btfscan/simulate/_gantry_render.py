@@ -389,7 +389,7 @@ class SliceRenderer:
         p1 = Ms[1] @ q
         blur_px = float(np.max(np.hypot(*(p0[:2] / p0[2] - p1[:2] / p1[2]))))
         self.last_blur_px = blur_px
-        k = int(min(12, math.ceil(blur_px / 1.5) + 1))  # sub-poses at most 1.5 px apart
+        k = int(min(12, math.ceil(blur_px / 2.0) + 1))  # sub-poses at most 2 px apart at the black ring
         self.last_subframes = k
         if blur_px < 0.2:
             return
