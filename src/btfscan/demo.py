@@ -60,20 +60,22 @@ def run_capture_path(out: Path, material: str, seconds: float, method: str) -> d
         return None
     from btfscan.cli import main as cli
 
-    capture, slices, btf = out / f"{material}-capture", out / f"{material}-captured-slices.zarr", out / f"{material}-captured-{method}.zarr"
+    capture, slices = out / f"{material}-capture", out / f"{material}-captured-slices.zarr"
     t = _step(f"virtual gantry: eight {seconds:g}-s videos of '{material}' -> {capture}")
-    if cli(["simulate", material, "--out", str(capture), "--seconds-per-slice", str(seconds)]) != 0:
+    if cli(["simulate", material, "--out", str(capture), "--seconds-per-slice", str(seconds),
+            "--truth-size", "64"]) != 0:
         raise SystemExit("simulate failed")
     _done(t)
     t = _step(f"processing the capture -> {slices} (report in {out / 'process-report'})")
     if cli(["process", str(capture), "--out", str(slices), "--report", str(out / "process-report")]) != 0:
         raise SystemExit("process failed")
     _done(t)
-    t = _step(f"reconstruction ('{method}') -> {btf}")
-    if cli(["reconstruct", str(slices), "--out", str(btf), "--method", method]) != 0:
-        raise SystemExit("reconstruct failed")
+    t = _step("accuracy against the simulator's truth, and the paper's comparison: the BTF reconstructed "
+              "from the processed videos vs from the sparse reference, both against the dense reference")
+    if cli(["process-accuracy", str(capture), "--slices", str(slices), "--end-to-end", str(out / "end-to-end")]) != 0:
+        raise SystemExit("process-accuracy failed")
     _done(t)
-    return {"capture": str(capture), "slices": str(slices), "btf": str(btf)}
+    return {"capture": str(capture), "slices": str(slices)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,10 +35,19 @@ def _default_chunks(n: int, h: int, w: int, kind: str) -> tuple[int, int, int, i
     return (max(cn, 1), min(h, 64), min(w, 64), 3)
 
 
-def _compressors() -> Any:
+COMPRESSIONS = ("auto", "lz4", "none")
+
+
+def _compressors(compression: str, kind: str) -> Any:
     from zarr.codecs import BloscCodec
 
-    # lz4 + byte shuffle: fast enough to keep up with reconstruction output.
+    if compression not in COMPRESSIONS:
+        raise BtfscanError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+    # A dense BTF is noise-like float16 where lz4 saves only ~25 % of the space
+    # but adds ~40 % to the write time of a reconstruction, so "auto" stores BTFs
+    # raw and the (small) slice sets compressed.
+    if compression == "none" or (compression == "auto" and kind == "btf"):
+        return None
     return [BloscCodec(cname="lz4", clevel=3, shuffle="shuffle")]
 
 
@@ -223,10 +232,12 @@ def create_imageset(
     slice_index: ArrayLike | None = None,
     slices: Sequence[SliceSpec] | None = None,
     chunks: tuple[int, int, int, int] | None = None,
+    compression: str = "auto",
     extra_attrs: Mapping[str, Any] | None = None,
 ) -> ImageSetWriter:
     """Start writing an image set; any stale ``.partial`` of the same name is removed."""
     p = _check_path(path)
+    codecs = _compressors(compression, kind)
     if kind not in KINDS:
         raise BtfscanError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
     if sampling not in SAMPLINGS:
@@ -271,7 +282,7 @@ def create_imageset(
         shape=(n, int(height), int(width), 3),
         dtype=dt,
         chunks=chunks or _default_chunks(n, int(height), int(width), kind),
-        compressors=_compressors(),
+        compressors=codecs,
         fill_value=0,
     )
     d = group.create_array("directions", shape=dirs.shape, dtype=np.float64)

@@ -22,7 +22,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-plane-fit", action="store_true", help="skip the height/tilt fit (sample on the border plane)")
     p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid)")
     p.add_argument("--no-colour", action="store_true", help="skip the colour matrix (identity)")
-    p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default 4)")
+    p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default: the paper's 4 at 900 frames a turn, scaled to the video length)")
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
     p.add_argument("--dtype", default=d.dtype, choices=("float16", "float32"))

@@ -81,7 +81,7 @@ class ProcessSettings:
 
     scan_reduce: int = 4
     step_deg: float = 15.0
-    window: int = 4
+    window: int | None = None  # ± frames for the sharpest; None: 4 per 900 frames a turn (paper), scaled
     n_bright: int = 2
     specular_offset_deg: float = 1.0
     dark: float = 3.0
@@ -110,6 +110,14 @@ class ProcessSettings:
         """The settings one stage depends on (its part of the cache key)."""
         d = self.to_dict()
         return {k: d[k] for k in d if any(k.startswith(n) for n in prefix_or_names)}
+
+
+def search_window(settings: ProcessSettings, n_frames: int) -> int:
+    """± frames searched for the sharpest frame: the paper's ±4 at 900 frames a turn, scaled
+    to the video's length (so short test captures keep the same angular window)."""
+    if settings.window is not None:
+        return int(settings.window)
+    return max(1, int(round(4 * n_frames / 900)))
 
 
 _SELECT_KEYS = ("step_deg", "window", "n_bright", "specular_offset_deg", "dark", "saturated", "rotation_rounds")
@@ -251,7 +259,7 @@ def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: P
         g = geo.get(int(f))
         if isinstance(g, str):
             warnings.append(g + "; using a neighbouring frame")
-            reach = settings.window if sel.role[i] == "grid" else 2
+            reach = search_window(settings, scan.n_frames) if sel.role[i] == "grid" else 2
             cands = sorted((k for k in range(int(f) - reach, int(f) + reach + 1)
                             if 0 <= k < scan.n_frames and k not in chosen
                             and not isinstance(geo.get(k), str)),
@@ -273,7 +281,7 @@ def _select_slice(capture, entry, path, scan: FrameScan, cam, und, layout, setti
     rounds = max(1, settings.rotation_rounds)
     for _round in range(rounds + 2):
         if _round < rounds:
-            sel = select_frames(scan, rot, step_deg=settings.step_deg, window=settings.window,
+            sel = select_frames(scan, rot, step_deg=settings.step_deg, window=search_window(settings, scan.n_frames),
                                 n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg,
                                 dark=settings.dark, saturated=settings.saturated, label=label)
         new = [int(f) for f in sel.frames if int(f) not in geo]

@@ -82,31 +82,34 @@ def design_study(
     size: int = 12,
     seed: int = 0,
     log: Callable[[str], None] | None = None,
+    threads: int | None = 1,
 ) -> dict[str, Any]:
     """Sweep α (and elevation pairs) over reference materials; one row per (elevations, method, α).
 
     Each row: ``alpha``, ``elevations``, ``method``, ``cosine``, ``per_material`` {name: scores}
     and the means over materials of ``psnr_linear_db``, ``psnr_db``, ``ssim`` and of the per-group
-    linear PSNRs. The result also holds ``recommended`` (see the module docstring) and the settings.
+    linear PSNRs (numba on ``threads`` threads: 1 is fastest for these small
+    crops). The result also holds ``recommended`` (see the module docstring) and the settings.
     """
     from btfscan.materials import get_material
-    from btfscan.reconstruct._model_compare import material_sample_sets, score
+    from btfscan.reconstruct._model_compare import material_sample_sets, numba_threads, score
     from btfscan.reconstruct._registry import prepare
 
     al, pairs, names, meths = _check(alphas, elevation_pairs, materials, methods, size)
     t0 = time.perf_counter()
     per: dict[tuple, dict[str, dict]] = {}
-    for name in names:
-        mat = get_material(name, seed=seed)
-        ref = np.asarray(mat.evaluate(btf_directions(), size=int(size)), dtype=np.float32)
-        for el in pairs:
-            sets = material_sample_sets(mat, size=int(size), arm_offsets=al, elevations=el)
-            for a, (x, d, k, sl) in zip(al, sets):
-                for m in meths:
-                    p = prepare(m, slice_directions=d, slice_index=k, slices=sl, cosine=bool(cosine))
-                    per.setdefault((el, m, a), {})[name] = score(ref, p.apply(x), elevations=el)
-        if log:
-            log(f"{name}: done ({time.perf_counter() - t0:.0f} s)")
+    with numba_threads(threads):
+        for name in names:
+            mat = get_material(name, seed=seed)
+            ref = np.asarray(mat.evaluate(btf_directions(), size=int(size)), dtype=np.float32)
+            for el in pairs:
+                sets = material_sample_sets(mat, size=int(size), arm_offsets=al, elevations=el)
+                for a, (x, d, k, sl) in zip(al, sets):
+                    for m in meths:
+                        p = prepare(m, slice_directions=d, slice_index=k, slices=sl, cosine=bool(cosine))
+                        per.setdefault((el, m, a), {})[name] = score(ref, p.apply(x), elevations=el)
+            if log:
+                log(f"{name}: done ({time.perf_counter() - t0:.0f} s)")
     rows = []
     for el in pairs:
         for m in meths:

@@ -13,6 +13,7 @@ extrapolated).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -33,6 +34,27 @@ DEFAULT_METHODS: tuple[tuple[str, str, dict], ...] = (
     ("model", "model", {}),
     ("model-noresidual", "model", {"residual": False}),
 )
+
+
+@contextlib.contextmanager
+def numba_threads(n: int | None = 1):
+    """Run numba's parallel kernels on ``n`` threads inside the block (None: leave as is).
+
+    The comparison and the design study make thousands of tiny kernel calls (one per view
+    direction of the brightness scan, a few dozen texels each): there, thread start-up and
+    spinning cost far more than they gain, worst on a loaded machine (measured ≈ 80× slower
+    with 2 threads than with 1 under load)."""
+    if n is None:
+        yield
+        return
+    import numba
+
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
 
 
 def material_samples(
@@ -73,7 +95,8 @@ def material_sample_sets(
     # (slice, φv, α, 4), view-major so that each evaluation chunk shares its views across α
     d = np.stack([np.stack([s.directions(scan) for s in sl], axis=0) for sl in per], axis=2)
     n_s, n_a = d.shape[0], d.shape[2]
-    bright = src.brightness(d.reshape(-1, 4)).reshape(n_s, 360, n_a)
+    with numba_threads(1):
+        bright = src.brightness(d.reshape(-1, 4)).reshape(n_s, 360, n_a)
     geo = []
     for j, sl in enumerate(per):
         dirs, idx = slice_directions(sl, [choose_azimuths(bright[i, :, j]) for i in range(n_s)])
@@ -209,6 +232,7 @@ def run_comparison(
     cosine: Sequence[bool] = (False, True),
     seed: int = 0,
     log=None,
+    threads: int | None = 1,
 ) -> dict[str, Any]:
     """Every method (with and without cosine handling) on every material and the analytic population at
     every α, scored against the exact reference: {"settings", "results": {"alpha_A": {set: {label: scores}}}}.
@@ -232,14 +256,15 @@ def run_comparison(
             log(f"α={akey[6:]} {n:12s} " + " ".join(f"{lb}:{v['psnr_linear_db']:.2f}" for lb, v in row.items())
                 + f"  ({time.perf_counter() - t0:.0f} s)")
 
-    for n in names:
-        mat = get_material(n, seed=seed)
-        ref = np.asarray(mat.evaluate(btf_directions(), size=int(size)), dtype=np.float32)
-        for a, (s, d, k, sl) in zip(al, material_sample_sets(mat, size=int(size), arm_offsets=al)):
-            run_set(f"alpha_{a:g}", n, s, d, k, sl, ref)
-    if population:
-        for a in al:
-            run_set(f"alpha_{a:g}", "population", *population_samples(arm_offset=a))
+    with numba_threads(threads):
+        for n in names:
+            mat = get_material(n, seed=seed)
+            ref = np.asarray(mat.evaluate(btf_directions(), size=int(size)), dtype=np.float32)
+            for a, (s, d, k, sl) in zip(al, material_sample_sets(mat, size=int(size), arm_offsets=al)):
+                run_set(f"alpha_{a:g}", n, s, d, k, sl, ref)
+        if population:
+            for a in al:
+                run_set(f"alpha_{a:g}", "population", *population_samples(arm_offset=a))
     return {"settings": {"materials": names, "tuned": [n for n in names if n in TUNED_MATERIALS],
                          "held_out": [n for n in names if n not in TUNED_MATERIALS], "size": int(size),
                          "alphas": al, "population": bool(population), "labels": [r[0] for r in rows],

@@ -40,6 +40,7 @@ from btfscan.simulate._gantry_render import (
     SliceRenderer,
     board_textures,
     encode_response,
+    lerp_textures,
     undistorted_grid,
 )
 from btfscan.simulate._gantry_scene import (
@@ -166,6 +167,7 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
         return key_cache[k]
 
     tex = None
+    tex_buf = None
     try:
         exposure = s.fixed_exposure
         first = frames[0] if len(frames) else 0
@@ -184,9 +186,12 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             else:
                 Tb = key_texture(kb)
                 a = (f - ka) / (kb - ka)
-                tex = Ta + np.float32(a) * (Tb - Ta)
-            off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
-            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s, noise_offset=off)
+                if tex_buf is None:
+                    tex_buf = np.empty_like(Ta)
+                lerp_textures(Ta, Tb, a, tex_buf)
+                tex = tex_buf
+            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s,
+                                         noise_key=int(rng.integers(0, 2**62)))
             if stream is not None:
                 vf = av.VideoFrame.from_ndarray(img, format="rgb24")
                 for pkt in stream.encode(vf):

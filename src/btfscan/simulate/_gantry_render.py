@@ -193,6 +193,161 @@ def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
     return msum / mw if mw > 0 else 0.0
 
 
+_U64_1 = np.uint64(0x9E3779B97F4A7C15)
+_U64_2 = np.uint64(0xBF58476D1CE4E5B9)
+_U64_3 = np.uint64(0x94D049BB133111EB)
+
+
+@numba.njit(cache=True, inline="always")
+def _mix64(z):
+    """splitmix64 finaliser: a counter-based generator (independent streams per key and counter)."""
+    z = (z ^ (z >> np.uint64(30))) * _U64_2
+    z = (z ^ (z >> np.uint64(27))) * _U64_3
+    return z ^ (z >> np.uint64(31))
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _gauss(key, counter):
+    """A standard normal deviate from (key, counter): sum of four 16-bit uniforms (Irwin-Hall),
+    rescaled to unit variance (exact mean and variance, tails cut at ±3.46σ)."""
+    z = _mix64(key + counter * _U64_1)
+    m = np.uint64(0xFFFF)
+    s = (np.float32(z & m) + np.float32((z >> np.uint64(16)) & m) + np.float32((z >> np.uint64(32)) & m)
+         + np.float32(z >> np.uint64(48)))
+    # sum of 4 U[0,1) (discrete, step 1/65536): mean 2 - 2/65536 ... rescale to N(0,1)
+    return (s * np.float32(1.0 / 65536.0) - np.float32(2.0 - 2.0 / 65536.0)) * np.float32(1.7320508)
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _blurred(lin, A, k, x, y, W, H):
+    """Mean over the k sub-poses of lin (H, W, 3) bilinearly sampled at A[j] @ (x, y, 1)
+    (clamped to the frame, i.e. replicated borders); k = 0 reads the pixel itself."""
+    if k == 0:
+        return lin[y, x, 0], lin[y, x, 1], lin[y, x, 2]
+    r = np.float32(0.0)
+    g = np.float32(0.0)
+    b = np.float32(0.0)
+    wm = W - 1.0
+    hm = H - 1.0
+    for j in range(k):
+        u = A[j, 0, 0] * x + A[j, 0, 1] * y + A[j, 0, 2]
+        v = A[j, 1, 0] * x + A[j, 1, 1] * y + A[j, 1, 2]
+        u = min(max(u, 0.0), wm)
+        v = min(max(v, 0.0), hm)
+        i0 = min(int(u), W - 2)
+        j0 = min(int(v), H - 2)
+        fu = np.float32(u - i0)
+        fv = np.float32(v - j0)
+        w00 = (1 - fu) * (1 - fv)
+        w01 = fu * (1 - fv)
+        w10 = (1 - fu) * fv
+        w11 = fu * fv
+        r += w00 * lin[j0, i0, 0] + w01 * lin[j0, i0 + 1, 0] + w10 * lin[j0 + 1, i0, 0] + w11 * lin[j0 + 1, i0 + 1, 0]
+        g += w00 * lin[j0, i0, 1] + w01 * lin[j0, i0 + 1, 1] + w10 * lin[j0 + 1, i0, 1] + w11 * lin[j0 + 1, i0 + 1, 1]
+        b += w00 * lin[j0, i0, 2] + w01 * lin[j0, i0 + 1, 2] + w10 * lin[j0 + 1, i0, 2] + w11 * lin[j0 + 1, i0 + 1, 2]
+    ik = np.float32(1.0 / k)
+    return r * ik, g * ik, b * ik
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def blur_linear(lin, A, k, out):
+    """Motion blur only (float32 (H, W, 3) out): the mean of the k sub-pose warps A of lin."""
+    H, W = lin.shape[0], lin.shape[1]
+    for y in range(H):
+        for x in range(W):
+            r, g, b = _blurred(lin, A, k, x, y, W, H)
+            out[y, x, 0] = r
+            out[y, x, 1] = g
+            out[y, x, 2] = b
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def blur_finish_frame(lin, A, k, exposure, key, shot, read, lut, out, meter_step):
+    """One pass from the linear frame to 8 bits: motion blur (k sub-pose warps A, see
+    :func:`_blurred`), exposure, sensor noise (σ² = shot·e + read², fresh per pixel, channel and
+    ``key`` from a counter-based generator), clipping and the tone curve. Returns the camera's
+    meter reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame."""
+    H, W = lin.shape[0], lin.shape[1]
+    msum = 0.0
+    mw = 0.0
+    cx = 0.5 * W
+    cy = 0.5 * H
+    sig2 = 2.0 * (0.3 * W) ** 2
+    r2 = np.float32(read * read)
+    shot32 = np.float32(shot)
+    ex = np.float32(exposure)
+    noisy = shot > 0.0 or read > 0.0
+    scale = np.float32(LUT_SIZE - 1)
+    ukey = _mix64(np.uint64(key))
+    for y in range(H):
+        meter_row = meter_step > 0 and y % meter_step == 0
+        base = np.uint64(y * W * 3)
+        for x in range(W):
+            r, g, b = _blurred(lin, A, k, x, y, W, H)
+            e0 = max(r * ex, np.float32(0.0))
+            e1 = max(g * ex, np.float32(0.0))
+            e2 = max(b * ex, np.float32(0.0))
+            if noisy:
+                c = base + np.uint64(3 * x)
+                n0 = e0 + math.sqrt(shot32 * e0 + r2) * _gauss(ukey, c)
+                n1 = e1 + math.sqrt(shot32 * e1 + r2) * _gauss(ukey, c + np.uint64(1))
+                n2 = e2 + math.sqrt(shot32 * e2 + r2) * _gauss(ukey, c + np.uint64(2))
+            else:
+                n0, n1, n2 = e0, e1, e2
+            out[y, x, 0] = lut[int(min(max(n0, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
+            out[y, x, 1] = lut[int(min(max(n1, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
+            out[y, x, 2] = lut[int(min(max(n2, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
+            if meter_row and x % meter_step == 0:
+                wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
+                lum = 0.2126 * min(e0, 1.0) + 0.7152 * min(e1, 1.0) + 0.0722 * min(e2, 1.0)
+                msum += wgt * lum
+                mw += wgt
+    return msum / mw if mw > 0 else 0.0
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def sample_geometry(P, C, L, R, axis, led_pow, inv_half2, half_open, s_p, WI, WO, F):
+    """Per texel of the sample (points P (n, n, 3), board frame): unit light and view vectors in
+    the sample frame (rows of R are not used: wi_s = wi @ R), and F = irradiance × border shadow."""
+    n0, n1 = P.shape[0], P.shape[1]
+    ln2 = math.log(2.0)
+    for i in range(n0):
+        for j in range(n1):
+            px, py, pz = P[i, j, 0], P[i, j, 1], P[i, j, 2]
+            lx, ly, lz = L[0] - px, L[1] - py, L[2] - pz
+            r2 = lx * lx + ly * ly + lz * lz
+            rn = math.sqrt(r2)
+            lx, ly, lz = lx / rn, ly / rn, lz / rn
+            vx, vy, vz = C[0] - px, C[1] - py, C[2] - pz
+            vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+            vx, vy, vz = vx / vn, vy / vn, vz / vn
+            for a in range(3):
+                WI[i, j, a] = lx * R[0, a] + ly * R[1, a] + lz * R[2, a]
+                WO[i, j, a] = vx * R[0, a] + vy * R[1, a] + vz * R[2, a]
+            # LED falloff (irradiance(), 1 at the origin): |L|² g(ψ) / r², ψ off the LED axis
+            cospsi = min(max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), -1.0), 1.0)
+            psi = math.degrees(math.acos(cospsi))
+            E = led_pow * math.exp(-ln2 * psi * psi * inv_half2) / r2
+            # border shadow: the ray to the LED leaves the board plane z = 0 outside the opening
+            t0 = -pz / (L[2] - pz)
+            qx = px + t0 * (L[0] - px)
+            qy = py + t0 * (L[1] - py)
+            m = max(abs(qx), abs(qy))
+            sh = min(max(0.5 + (half_open - m) / s_p, 0.0), 1.0)
+            F[i, j] = E * sh
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def lerp_textures(Ta, Tb, a, out):
+    """out = Ta + a (Tb - Ta) (float32, in one pass)."""
+    fa = np.float32(a)
+    Ta1 = Ta.reshape(-1)
+    Tb1 = Tb.reshape(-1)
+    o1 = out.reshape(-1)
+    for i in range(Ta1.shape[0]):
+        o1[i] = Ta1[i] + fa * (Tb1[i] - Ta1[i])
+
+
 # --------------------------------------------------------------------------------------------
 # static and per-frame textures
 # --------------------------------------------------------------------------------------------
@@ -292,7 +447,12 @@ class SliceRenderer:
         self.X, self.Y = material.texel_centres((n, n), self.s_p, (0.0, 0.0))
         Xg, Yg = np.meshgrid(self.X, self.Y)
         R = scene.R_tilt
-        self.P = scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1]  # (n, n, 3) board frame
+        self.P = np.ascontiguousarray(scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1])  # board frame
+        self._WI = np.empty((n, n, 3), np.float64)
+        self._WO = np.empty((n, n, 3), np.float64)
+        self._F = np.empty((n, n), np.float32)
+        self._A = np.zeros((12, 2, 3), np.float64)
+        self._k = 0
         # coarse board shading grid
         self.g_half = 110.0
         self.g_p = 4.0
@@ -300,9 +460,8 @@ class SliceRenderer:
         GX, GY = np.meshgrid(gx, gx[::-1])
         self.G = np.stack([GX, GY, np.zeros_like(GX)], -1)
         self.lut = response_lut(rig.camera.response)
-        rng = np.random.default_rng([s.seed, 99])
-        self.pad = 64
-        self.bank = rng.standard_normal((H + self.pad, W + self.pad, 3), dtype=np.float32)
+        self.noise_seed = int(np.random.default_rng([s.seed, 99]).integers(0, 2**62))
+        self.pad = 64  # range of the legacy ``noise_offset`` keys drawn per frame
         self.out_u8 = np.empty((H, W, 3), np.uint8)
         self.lin = np.empty((H, W, 3), np.float32)
         self.acc = np.empty((H, W, 3), np.float32)
@@ -313,24 +472,22 @@ class SliceRenderer:
         """Radiance of the sample in its own frame (n, n, 3) for camera centre C and LED L."""
         scene = self.scene
         P = self.P
-        R = scene.R_tilt
-        wi = L - P
-        wi /= np.linalg.norm(wi, axis=-1, keepdims=True)
-        wo = C - P
-        wo /= np.linalg.norm(wo, axis=-1, keepdims=True)
-        wi_s = wi @ R
-        wo_s = wo @ R
-        E = irradiance(scene, L, P)
-        # shadow of the border (the board plane z = 0 outside the opening)
-        t0 = -P[..., 2] / (L[2] - P[..., 2])
-        Q = P[..., :2] + t0[..., None] * (L[:2] - P[..., :2])
-        m = np.maximum(np.abs(Q[..., 0]), np.abs(Q[..., 1]))
-        sh = np.clip(0.5 + (scene.rig.board.sample_size_mm / 2 - m) / self.s_p, 0.0, 1.0)
+        C = np.asarray(C, np.float64)
+        L = np.asarray(L, np.float64)
+        wi_s = self._WI
+        wo_s = self._WO
+        F = self._F
+        axis = -L / np.linalg.norm(L)
+        half = scene.settings.led_beam_deg / 2
+        # per-texel light/view vectors in the sample frame, LED falloff (irradiance()) and the
+        # border's shadow (the board plane z = 0 outside the opening), in one numba pass
+        sample_geometry(P, C, L, scene.R_tilt, axis, float(L @ L), 1.0 / half**2,
+                        scene.rig.board.sample_size_mm / 2, self.s_p, wi_s, wo_s, F)
         if hasattr(self.material, "shade_frame"):
             img = self.material.shade_frame(wi_s, wo_s, X=self.X, Y=self.Y)
         else:
             img = self.material.shade(wi_s[None], wo_s[None], size=(self.s_n, self.s_n), pitch_mm=self.s_p)[0]
-        img *= (E * sh).astype(np.float32)[..., None]
+        img *= F[..., None]
         return img
 
     def board_shading(self, C: NDArray, L: NDArray) -> NDArray:
@@ -356,6 +513,14 @@ class SliceRenderer:
 
     def render_lin(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
         """Linear camera RGB of a frame (float32 (H, W, 3), a reused buffer), motion blur included."""
+        lin = self._render_sharp(sl, frame, tex, shutter=shutter, C_L=C_L)
+        if self._k == 0:
+            return lin
+        blur_linear(lin, self._A, self._k, self.acc)
+        return self.acc
+
+    def _render_sharp(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
+        """The mid-exposure (sharp) linear frame into self.lin; sets the blur's sub-pose warps."""
         R, t, C, L = self.pose(sl, frame)
         if C_L is not None:
             C, L = C_L
@@ -364,12 +529,15 @@ class SliceRenderer:
         render_linear(self.XN, self.YN, Hb, Hs, self.scene.rig.board.sample_size_mm / 2,
                       self.alb, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
                       tex, self.s_half, self.s_p, self.scene.colour, self.lin)
+        self._k = 0
         if shutter > 0:
             self._blur(sl, frame, shutter, R, t)
         return self.lin
 
     def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray) -> None:
-        """Average of the frame warped to sub-poses over the exposure (board-plane homographies)."""
+        """Sub-pose warps of the motion blur over the exposure (board-plane homographies, affine
+        to < 0.01 px): sets self._A[:k] (output pixel -> sharp-frame pixel) and self._k (0: none).
+        The blurred frame is the mean of the k warped sharp frames."""
         s = self.scene.settings
         K = self.scene.K
         Kinv = np.linalg.inv(K)
@@ -393,8 +561,6 @@ class SliceRenderer:
         self.last_subframes = k
         if blur_px < 0.2:
             return
-        acc = self.acc
-        acc[...] = 0
         gx, gy = np.meshgrid(np.linspace(0, self.W - 1, 5), np.linspace(0, self.H - 1, 5))
         grid = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
         for j in range(k):
@@ -405,16 +571,24 @@ class SliceRenderer:
             # over the frame, and an affine warp is twice as fast
             q = M @ grid
             A = np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T
-            cv2.accumulate(cv2.warpAffine(self.lin, A, (self.W, self.H), flags=cv2.INTER_LINEAR,
-                                          borderMode=cv2.BORDER_REPLICATE), acc)
-        np.multiply(acc, 1.0 / k, out=self.lin)
+            # the sub-pose image at pixel p shows the sharp frame at A^-1 p
+            self._A[j] = cv2.invertAffineTransform(A)
+        self._k = k
 
     def render(self, sl: SliceTruth, frame: int, tex: NDArray, *, exposure: float, shutter: float,
-               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), C_L=None) -> tuple[NDArray[np.uint8], float]:
-        """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter)."""
+               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), noise_key: int | None = None,
+               C_L=None) -> tuple[NDArray[np.uint8], float]:
+        """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter).
+
+        The sensor noise is drawn fresh from a counter-based generator keyed by ``noise_key`` (or,
+        if None, by ``noise_offset``): the same key gives the same noise, distinct keys independent
+        noise. Blur, exposure, noise and the tone curve are one pass (blur_finish_frame)."""
         s = self.scene.settings
-        lin = self.render_lin(sl, frame, tex, shutter=shutter, C_L=C_L)
-        meter = finish_frame(lin, float(exposure), self.bank, int(noise_offset[0]), int(noise_offset[1]),
-                             float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
-                             self.lut, self.out_u8, 4)
+        lin = self._render_sharp(sl, frame, tex, shutter=shutter, C_L=C_L)
+        if noise_key is None:
+            noise_key = (int(noise_offset[0]) * 1_000_003 + int(noise_offset[1])) & (2**62 - 1)
+        key = (self.noise_seed ^ int(noise_key)) & (2**63 - 1)
+        meter = blur_finish_frame(lin, self._A, self._k, float(exposure), key,
+                                  float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
+                                  self.lut, self.out_u8, 4)
         return self.out_u8, float(meter)
