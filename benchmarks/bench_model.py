@@ -8,7 +8,7 @@
   tiled to 300×300, with 1 % multiplicative noise so no two texels are equal.
 * quality: linear PSNR (mean over the 6561 outputs of per-image PSNR, peak 1) of
   isotropic / additive / model against the exact reference for the seven
-  textured reference materials on a 12×12 crop, α = 120° (issue 5 targets:
+  textured reference materials on a 12×12 crop, the default α (issue 5 targets:
   model ≥ additive + 3 dB on average, never worse than additive by > 0.5 dB).
 """
 
@@ -124,7 +124,7 @@ def run(out_dir: pathlib.Path) -> dict:
 
     shutil.rmtree(dst, ignore_errors=True)
     shutil.rmtree(src, ignore_errors=True)
-    result["quality_12px_alpha120"] = _quality()
+    result["quality_12px_default_alpha"] = _quality()
     (out_dir / "bench_model.json").write_text(json.dumps(result, indent=2))
     return result
 

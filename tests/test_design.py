@@ -17,6 +17,7 @@ from btfscan.reconstruct._model_compare import (
     END_MARK,
     comparison_markdown,
     material_sample_sets,
+    numba_threads,
     run_comparison,
     update_markdown,
 )
@@ -33,7 +34,8 @@ def test_batched_samples_match_single_alpha_path():
     for alpha, (x, d, k, sl) in zip((75.0, 150.0), sets):
         slices = rig_slices(arm_offset=alpha)
         src = _MaterialSource(m, SIZE, 0.0747, "x")
-        b = src.brightness(np.concatenate([s.directions(np.arange(360.0)) for s in slices])).reshape(8, 360)
+        with numba_threads(1):  # thousands of tiny kernel calls: threads only cost here
+            b = src.brightness(np.concatenate([s.directions(np.arange(360.0)) for s in slices])).reshape(8, 360)
         d0, k0 = slice_directions(slices, [choose_azimuths(r) for r in b])
         np.testing.assert_array_equal(d, d0)
         np.testing.assert_array_equal(k, k0)
@@ -54,7 +56,10 @@ def test_sweep_rows_finite_and_lambert_exact():
         assert r["per_material"]["iso-glossy"]["psnr_linear_db"] < 99.0
         assert r["psnr_linear_db"] == pytest.approx(np.mean([v["psnr_linear_db"] for v in r["per_material"].values()]))
     best = max(rows, key=lambda r: r["psnr_linear_db"])
-    assert res["recommended"]["alpha"] == best["alpha"]
+    rec = res["recommended"]
+    assert rec["best_alpha"] == best["alpha"]
+    near = [r["alpha"] for r in rows if r["psnr_linear_db"] >= best["psnr_linear_db"] - rec["tolerance_db"]]
+    assert rec["alpha"] == max(near) and rec["margin_db"] <= 0 <= rec["margin_db"] + rec["tolerance_db"]
 
 
 def test_elevation_pairs_and_groups():

@@ -131,3 +131,21 @@ def test_mismatched_shapes_detected(tmp_path):
     d[...] = _dirs(5)
     with pytest.raises(BtfscanError, match=r"'directions' has shape \(5, 4\), expected \(4, 4\)"):
         open_imageset(p)
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_write_region_matches_zarr_including_edge_chunks(tmp_path, compression):
+    from btfscan.io import write_region
+
+    rng = np.random.default_rng(7)
+    full = rng.uniform(0, 1, (200, 70, 66, 3)).astype(np.float16)
+    with create_imageset(tmp_path / "r.zarr", directions=_dirs(200), height=70, width=66, kind="btf",
+                         sampling="custom", chunks=(81, 32, 32, 3), compression=compression) as w:
+        # regions that hit full chunks, edge chunks and chunks shared by two writes
+        for t0, t1 in ((0, 81), (81, 200)):
+            for r0, r1 in ((0, 32), (32, 70)):
+                for c0, c1 in ((0, 40), (40, 66)):
+                    write_region(w.images, (t0, r0, c0, 0), full[t0:t1, r0:r1, c0:c1])
+    np.testing.assert_array_equal(open_imageset(tmp_path / "r.zarr").texels(slice(None), slice(None)), full)
+    leftovers = [p for p in (tmp_path / "r.zarr").rglob("*") if ".tmp" in p.name]
+    assert leftovers == []

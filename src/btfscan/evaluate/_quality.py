@@ -118,7 +118,10 @@ def quality_table(
             _call(write_reference, mat, ref, _required=("size", "pitch_mm", "seed"), size=size, pitch_mm=pitch_mm,
                   seed=seed, progress=progress)
         t_ref = time.perf_counter() - t0
-        alpha = "" if arm_offset is None else f"_a{arm_offset:g}"
+        # the effective α is part of the key, so a change of the rig's default α never reuses stale slices
+        from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG
+
+        alpha = f"_a{(DEFAULT_ARM_OFFSET_DEG if arm_offset is None else arm_offset):g}"
         sl = work / f"slices_{key}_{source}{alpha}.zarr"
         t0 = time.perf_counter()
         if fresh or not sl.exists():

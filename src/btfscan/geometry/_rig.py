@@ -16,8 +16,9 @@ from numpy.typing import ArrayLike, NDArray
 from btfscan.geometry._angles import wrap_degrees
 
 #: Arm offset α (light azimuth at the start pose φv = 0). The paper does not
-#: give it; the rig design study (``btfscan design-study``) measures its effect.
-DEFAULT_ARM_OFFSET_DEG: float = 120.0
+#: give it; the rig design study (``btfscan design-study``, docs/model.md "Rig design
+#: study") measures its effect: 90° (quality plateau 30–90°, falling beyond 105°).
+DEFAULT_ARM_OFFSET_DEG: float = 90.0
 
 #: Nominal light (L1, L2) and camera (C1, C2) elevations of the rig.
 MEASURED_ELEVATIONS_DEG: tuple[float, float] = (30.0, 65.0)

@@ -26,6 +26,7 @@ from btfscan.io._store import (
     create_imageset,
     open_imageset,
     write_imageset,
+    write_region,
 )
 
 __all__ = [
@@ -36,6 +37,7 @@ __all__ = [
     "create_imageset",
     "open_imageset",
     "write_imageset",
+    "write_region",
 ]
 
 # Capture folder and UTIA BRDF (engineer "simulator"; docs/capture-format.md)

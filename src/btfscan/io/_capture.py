@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from btfscan.geometry._rig import DEFAULT_ARM_OFFSET_DEG
 import tomli_w
 
 from btfscan._errors import BtfscanError
@@ -54,7 +56,7 @@ class Gantry:
 
     light_elevations_deg: tuple[float, float] = (30.0, 65.0)  # L1, L2
     camera_elevations_deg: tuple[float, float] = (30.0, 65.0)  # C1, C2
-    arm_offset_deg: float = 120.0  # α: light azimuth when the camera is at φv = 0
+    arm_offset_deg: float = DEFAULT_ARM_OFFSET_DEG  # α: light azimuth when the camera is at φv = 0
     light_distance_mm: float = 250.0  # LED to board origin
     camera_distance_mm: float = 250.0  # camera centre to board origin
     start_camera_azimuth_deg: float = 0.0  # camera azimuth at the start of every slice

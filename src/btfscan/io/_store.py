@@ -51,6 +51,48 @@ def _compressors(compression: str, kind: str) -> Any:
     return [BloscCodec(cname="lz4", clevel=3, shuffle="shuffle")]
 
 
+def write_region(array: zarr.Array, start: Sequence[int], data: NDArray) -> None:
+    """``array[start : start + data.shape] = data``, writing whole uncompressed chunks directly.
+
+    Zarr's generic write path costs about 3× a plain file write for the
+    gigabytes a reconstruction produces; for an uncompressed array on a local
+    store a chunk file is just the chunk's C-order little-endian bytes, so full
+    chunks inside the region are written as files (atomically, via a temporary
+    name) and only partial chunks go through zarr.
+    """
+    data = np.asarray(data, dtype=array.dtype)
+    shape, chunks = tuple(array.shape), tuple(array.metadata.chunk_grid.chunk_shape)
+    fast = (
+        isinstance(array.store, zarr.storage.LocalStore)
+        and len(array.metadata.codecs) == 1
+        and type(array.metadata.codecs[0]).__name__ == "BytesCodec"
+        and (array.dtype.itemsize == 1 or str(array.metadata.codecs[0].endian.value) == "little")
+    )
+    lo = [int(x) for x in start]
+    hi = [a + n for a, n in zip(lo, data.shape)]
+    if not fast:
+        array[tuple(slice(a, b) for a, b in zip(lo, hi))] = data
+        return
+    root = Path(array.store.root) / array.path
+    ranges = [range(a // c, -(-b // c)) for a, b, c in zip(lo, hi, chunks)]
+    for idx in np.ndindex(*(len(r) for r in ranges)):
+        cidx = tuple(r[i] for r, i in zip(ranges, idx))
+        c_lo = [ci * c for ci, c in zip(cidx, chunks)]
+        c_hi = [min(a + c, n) for a, c, n in zip(c_lo, chunks, shape)]
+        sel = tuple(slice(a - o, b - o) for a, b, o in zip(c_lo, c_hi, lo))
+        full = all(a >= l and b <= h and b - a == c for a, b, l, h, c in zip(c_lo, c_hi, lo, hi, chunks))
+        if not full:  # edge or partial chunk: let zarr pad and merge it
+            array[tuple(slice(max(a, l), min(b, h)) for a, b, l, h in zip(c_lo, c_hi, lo, hi))] = data[
+                tuple(slice(max(a, l) - o, min(b, h) - o) for a, b, l, h, o in zip(c_lo, c_hi, lo, hi, lo))
+            ]
+            continue
+        key = root / array.metadata.chunk_key_encoding.encode_chunk_key(cidx)
+        key.parent.mkdir(parents=True, exist_ok=True)
+        tmp = key.with_name(key.name + f".tmp{os.getpid()}")
+        np.ascontiguousarray(data[sel]).tofile(tmp)
+        os.replace(tmp, key)
+
+
 class ImageSet:
     """A lazily opened image set. Use :func:`open_imageset` to get one."""
 
@@ -175,7 +217,9 @@ class ImageSetWriter:
     def write_block(self, rows: slice, cols: slice, block: ArrayLike) -> None:
         """Write all images of a block of texels: (N, h, w, 3)."""
         arr = np.asarray(block)
-        self.images[:, rows, cols, :] = arr.astype(self.images.dtype, copy=False)
+        r0 = rows.start or 0
+        c0 = cols.start or 0
+        write_region(self.images, (0, r0, c0, 0), arr)
 
     def update_attrs(self, **attrs: Any) -> None:
         self._group.attrs.update(attrs)

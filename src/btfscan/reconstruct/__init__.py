@@ -23,6 +23,7 @@ from btfscan.reconstruct._registry import (
 from btfscan.reconstruct import _linear  # noqa: F401  (registers additive, multiplicative, isotropic)
 from btfscan.reconstruct._linear import PASS_RULES, build_geometry, elevation_pairs
 from btfscan.reconstruct._run import reconstruct
+from btfscan.reconstruct._design import design_study
 
 import importlib as _importlib
 
@@ -40,6 +41,7 @@ __all__ = [
     "LinearPrepared",
     "Prepared",
     "build_geometry",
+    "design_study",
     "elevation_pairs",
     "get_method",
     "list_methods",

@@ -111,11 +111,13 @@ def _design_study(args: argparse.Namespace) -> int:
         pairs = [MEASURED_ELEVATIONS_DEG]
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     res = design_study(args.alphas, elevation_pairs=pairs, materials=args.materials, methods=args.method,
-                       cosine=not args.no_cosine, size=args.size, log=log)
+                       cosine=not args.no_cosine, size=args.size, log=log, seed=args.seed,
+                       tolerance_db=args.tolerance)
     cmd = _command_line("design-study", args, [("--alphas", "alphas"), ("--elevations", "elevations"),
                                                ("--elevation-pairs", "elevation_pairs"),
                                                ("--materials", "materials"), ("--size", "size"),
                                                ("--method", "method"), ("--no-cosine", "no_cosine"),
+                                               ("--seed", "seed"), ("--tolerance", "tolerance"),
                                                ("--out", "out"), ("--plot", "plot")])
     paths = write_design(res, Path(args.out), plot=Path(args.plot) if args.plot else None, command=cmd)
     print((Path(paths["markdown"])).read_text())
@@ -169,6 +171,9 @@ def _register_studies(subparsers) -> None:
     p.add_argument("--size", type=int, default=12, help="texel crop side (default 12)")
     p.add_argument("--method", nargs="+", default=["model"], help="method(s); the first decides (default model)")
     p.add_argument("--no-cosine", action="store_true", help="without cosine handling (default: with)")
+    p.add_argument("--seed", type=int, default=0, help="material texture seed (default 0)")
+    p.add_argument("--tolerance", type=float, default=0.2, metavar="DB",
+                   help="recommend the largest α within DB of the best mean linear PSNR (default 0.2)")
     p.add_argument("--out", default="design-study", metavar="DIR", help="output folder (default ./design-study)")
     p.add_argument("--plot", default=None, metavar="PNG", help="plot path (default DIR/design-study.png)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

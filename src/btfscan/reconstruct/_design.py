@@ -7,9 +7,13 @@ method(s) and scored against the exact dense reference (computed once per
 material: it does not depend on the rig). Optionally the two measured
 elevations are swept too (pairs such as 30/65, 25/60, 35/70).
 
-The recommended α is the one with the highest mean linear PSNR (over the
-materials) for the first method at the first elevation pair; the sRGB PSNR and
-the margin to the runner-up are reported beside it.
+The recommended α is, for the first method at the first elevation pair, the
+**largest α whose mean linear PSNR (over the materials) is within ``tolerance_db``
+(default 0.2 dB) of the best**: differences that small are below what a 12-texel
+crop resolves, and a larger offset keeps the light arm further from the camera
+arm (clearance, no light occluded by the camera, no near-retro-reflective
+configurations a real rig cannot build). The α with the highest mean (``best_alpha``),
+the sRGB PSNR and the margin are reported beside it.
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ def design_study(
     seed: int = 0,
     log: Callable[[str], None] | None = None,
     threads: int | None = 1,
+    tolerance_db: float = 0.2,
 ) -> dict[str, Any]:
     """Sweep α (and elevation pairs) over reference materials; one row per (elevations, method, α).
 
@@ -120,12 +125,15 @@ def design_study(
                 rows.append({"alpha": a, "elevations": list(el), "method": m, "cosine": bool(cosine),
                              **mean, "per_material": pm})
     first = [r for r in rows if r["method"] == meths[0] and tuple(r["elevations"]) == pairs[0]]
-    order = sorted(first, key=lambda r: -r["psnr_linear_db"])
-    best = order[0]
-    rec = {"alpha": best["alpha"], "elevations": best["elevations"], "method": meths[0],
-           "psnr_linear_db": best["psnr_linear_db"], "psnr_db": best["psnr_db"], "ssim": best["ssim"],
-           "runner_up_alpha": order[1]["alpha"] if len(order) > 1 else None,
-           "margin_db": best["psnr_linear_db"] - order[1]["psnr_linear_db"] if len(order) > 1 else None,
+    top = max(first, key=lambda r: r["psnr_linear_db"])
+    tol = float(tolerance_db)
+    if not (math.isfinite(tol) and tol >= 0):
+        raise BtfscanError(f"tolerance must be a finite number ≥ 0 dB, got {tolerance_db!r}")
+    pick = max((r for r in first if r["psnr_linear_db"] >= top["psnr_linear_db"] - tol), key=lambda r: r["alpha"])
+    rec = {"alpha": pick["alpha"], "elevations": pick["elevations"], "method": meths[0],
+           "psnr_linear_db": pick["psnr_linear_db"], "psnr_db": pick["psnr_db"], "ssim": pick["ssim"],
+           "tolerance_db": tol, "best_alpha": top["alpha"], "best_psnr_linear_db": top["psnr_linear_db"],
+           "margin_db": pick["psnr_linear_db"] - top["psnr_linear_db"],
            "best_srgb_alpha": max(first, key=lambda r: r["psnr_db"])["alpha"]}
     if len(pairs) > 1:
         allm = [r for r in rows if r["method"] == meths[0]]
@@ -158,8 +166,10 @@ def design_markdown(result: dict[str, Any]) -> str:
                      + " | ".join(f(r["per_material"][n]["psnr_linear_db"]) for n in names) + " |")
     lines += ["", f"Recommended α = {rec['alpha']:g}° ({rec['method']}{cos}, elevations "
               f"{rec['elevations'][0]:g}/{rec['elevations'][1]:g}: mean PSNR {rec['psnr_linear_db']:.2f} dB linear, "
-              f"{rec['psnr_db']:.2f} dB sRGB; runner-up α = {f(rec['runner_up_alpha'], 0)}°, "
-              f"{f(rec['margin_db'])} dB behind; best sRGB PSNR at α = {rec['best_srgb_alpha']:g}°)."]
+              f"{rec['psnr_db']:.2f} dB sRGB, SSIM {rec['ssim']:.3f}): the largest α within "
+              f"{rec['tolerance_db']:g} dB of the best mean linear PSNR ({rec['best_psnr_linear_db']:.2f} dB at "
+              f"α = {rec['best_alpha']:g}°; {rec['margin_db']:+.2f} dB); best sRGB PSNR at "
+              f"α = {rec['best_srgb_alpha']:g}°."]
     if "best_elevations" in rec:
         b = rec["best_elevations"]
         lines.append(f"Best over all elevation pairs: {b['elevations'][0]:g}/{b['elevations'][1]:g} at "

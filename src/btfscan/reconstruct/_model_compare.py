@@ -286,7 +286,8 @@ def comparison_markdown(res: dict[str, Any]) -> str:
            f"{st['size']}×{st['size']} texels; means over materials of the mean-over-images PSNR; "
            "SSIM on sRGB; groups of `btfscan evaluate` (measured, interpolated, extrapolated).", "",
            "| α | method | tuned lin | held-out lin | held-out sRGB | held-out SSIM | held-out lin meas. | "
-           "held-out lin interp. | held-out lin extrap. | all 7 lin | all 7 sRGB | population lin |",
+           f"held-out lin interp. | held-out lin extrap. | all {len(st['materials'])} lin | "
+           f"all {len(st['materials'])} sRGB | population lin |",
            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for akey, per in results.items():
         for lab in st["labels"]:
@@ -317,14 +318,17 @@ def comparison_markdown(res: dict[str, Any]) -> str:
             linear = [lb for lb in st["labels"] if lb.endswith(c) and not lb.startswith("model")
                       and (c or "+cos" not in lb)]
             for n in sets:
+                bits = []
                 for q, qn in (("psnr_linear_db", "linear"), ("psnr_db", "sRGB"), ("ssim", "SSIM")):
                     mv = per[n][mlab][q]
                     best = max(linear, key=lambda lb: per[n][lb][q], default=None)
+                    nd = 3 if q == "ssim" else 2
                     if best is not None and per[n][best][q] > mv + (0.005 if q == "ssim" else 0.05):
-                        d = per[n][best][q] - mv
-                        worse.append(f"- α = {akey[6:]}°, {n}{' (held out)' if n in held else ''}: {mlab} "
-                                     f"{qn} {f(mv, 3 if q == 'ssim' else 2)} < {best} "
-                                     f"{f(per[n][best][q], 3 if q == 'ssim' else 2)} (−{f(d, 3 if q == 'ssim' else 2)})")
+                        bits.append(f"{qn} {f(mv, nd)} vs {best} {f(per[n][best][q], nd)} "
+                                    f"(−{f(per[n][best][q] - mv, nd)})")
+                if bits:
+                    worse.append(f"- α = {akey[6:]}°, {n}{' (held out)' if n in held else ''}, {mlab}: "
+                                 + "; ".join(bits))
     out += ["", "Where `model` is worse than the best linear method with the same cosine setting "
             "(by > 0.05 dB or > 0.005 SSIM):", ""] + (worse or ["- nowhere"])
     return "\n".join(out) + "\n"

@@ -21,7 +21,7 @@ import numpy as np
 
 from btfscan._errors import BtfscanError
 from btfscan.geometry import btf_directions
-from btfscan.io import create_imageset, open_imageset
+from btfscan.io import create_imageset, open_imageset, write_region
 from btfscan.reconstruct._registry import LinearPrepared, Prepared, prepare
 
 #: Output chunk length along the image axis (one view direction's 81 lights).
@@ -62,12 +62,12 @@ def _run_block(
         for t0 in range(0, prepared.n_targets, ROW_GROUP):
             t1 = min(t0 + ROW_GROUP, prepared.n_targets)
             y = prepared.apply_rows(x, t0, t1, out=buf[: t1 - t0])
-            dst[t0:t1, r0:r1, c0:c1, :] = _cast(y, dst.dtype)
+            write_region(dst, (t0, r0, c0, 0), _cast(y, dst.dtype))
     else:
         y = prepared.apply(x)
         if y.shape != (prepared.n_targets,) + x.shape[1:]:
             raise BtfscanError(f"method returned a block of shape {y.shape}, expected {(prepared.n_targets,) + x.shape[1:]}")
-        dst[:, r0:r1, c0:c1, :] = _cast(y, dst.dtype)
+        write_region(dst, (0, r0, c0, 0), _cast(y, dst.dtype))
     maps = {k: np.asarray(v, dtype=np.float32) for k, v in (prepared.maps(x) or {}).items()}
     return r0, c0, maps
 

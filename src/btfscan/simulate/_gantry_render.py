@@ -129,7 +129,7 @@ def render_linear(XN, YN, Hb, Hs, half_open, alb, b_half, b_p, base_alb, S4, g_h
     antialiased by the pixel's coverage (signed distance over the pixel footprint)."""
     H, W = XN.shape
     band = EDGE_BAND_MM
-    TS = 32  # tiles keep the texture fetches of neighbouring pixels in cache
+    TS = 16  # tiles keep the texture fetches of neighbouring pixels in cache (16: fastest measured)
     for ty in range(0, H, TS):
         for tx in range(0, W, TS):
             for y in range(ty, min(ty + TS, H)):
@@ -162,37 +162,6 @@ def render_linear(XN, YN, Hb, Hs, half_open, alb, b_half, b_p, base_alb, S4, g_h
                     out[y, x, 2] = colour[2, 0] * r + colour[2, 1] * g + colour[2, 2] * b
 
 
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
-def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
-    """Exposure, sensor noise, clipping and the tone curve to 8 bits; returns the camera's meter
-    reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame."""
-    H, W = lin.shape[0], lin.shape[1]
-    msum = 0.0
-    mw = 0.0
-    cx = 0.5 * W
-    cy = 0.5 * H
-    sig2 = 2.0 * (0.3 * W) ** 2
-    r2 = read * read
-    scale = LUT_SIZE - 1
-    for y in range(H):
-        meter_row = meter_step > 0 and y % meter_step == 0
-        for x in range(W):
-            for ch in range(3):
-                e = lin[y, x, ch] * exposure
-                if e < 0.0:
-                    e = 0.0
-                e2 = e + math.sqrt(shot * e + r2) * bank[y + oy, x + ox, ch]
-                e2 = min(max(e2, 0.0), 1.0)
-                out[y, x, ch] = lut[int(e2 * scale + 0.5)]
-            if meter_row and x % meter_step == 0:
-                wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
-                lum = (0.2126 * min(lin[y, x, 0] * exposure, 1.0) + 0.7152 * min(lin[y, x, 1] * exposure, 1.0)
-                       + 0.0722 * min(lin[y, x, 2] * exposure, 1.0))
-                msum += wgt * lum
-                mw += wgt
-    return msum / mw if mw > 0 else 0.0
-
-
 _U64_1 = np.uint64(0x9E3779B97F4A7C15)
 _U64_2 = np.uint64(0xBF58476D1CE4E5B9)
 _U64_3 = np.uint64(0x94D049BB133111EB)
@@ -206,103 +175,115 @@ def _mix64(z):
     return z ^ (z >> np.uint64(31))
 
 
+_M32 = np.uint64(0xFFFFFFFF)
+
+
 @numba.njit(cache=True, fastmath=True, inline="always")
-def _gauss(key, counter):
-    """A standard normal deviate from (key, counter): sum of four 16-bit uniforms (Irwin-Hall),
-    rescaled to unit variance (exact mean and variance, tails cut at ±3.46σ)."""
-    z = _mix64(key + counter * _U64_1)
-    m = np.uint64(0xFFFF)
-    s = (np.float32(z & m) + np.float32((z >> np.uint64(16)) & m) + np.float32((z >> np.uint64(32)) & m)
-         + np.float32(z >> np.uint64(48)))
-    # sum of 4 U[0,1) (discrete, step 1/65536): mean 2 - 2/65536 ... rescale to N(0,1)
-    return (s * np.float32(1.0 / 65536.0) - np.float32(2.0 - 2.0 / 65536.0)) * np.float32(1.7320508)
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _blurred(lin, A, k, x, y, W, H):
-    """Mean over the k sub-poses of lin (H, W, 3) bilinearly sampled at A[j] @ (x, y, 1)
-    (clamped to the frame, i.e. replicated borders); k = 0 reads the pixel itself."""
-    if k == 0:
-        return lin[y, x, 0], lin[y, x, 1], lin[y, x, 2]
-    r = np.float32(0.0)
-    g = np.float32(0.0)
-    b = np.float32(0.0)
-    wm = W - 1.0
-    hm = H - 1.0
-    for j in range(k):
-        u = A[j, 0, 0] * x + A[j, 0, 1] * y + A[j, 0, 2]
-        v = A[j, 1, 0] * x + A[j, 1, 1] * y + A[j, 1, 2]
-        u = min(max(u, 0.0), wm)
-        v = min(max(v, 0.0), hm)
-        i0 = min(int(u), W - 2)
-        j0 = min(int(v), H - 2)
-        fu = np.float32(u - i0)
-        fv = np.float32(v - j0)
-        w00 = (1 - fu) * (1 - fv)
-        w01 = fu * (1 - fv)
-        w10 = (1 - fu) * fv
-        w11 = fu * fv
-        r += w00 * lin[j0, i0, 0] + w01 * lin[j0, i0 + 1, 0] + w10 * lin[j0 + 1, i0, 0] + w11 * lin[j0 + 1, i0 + 1, 0]
-        g += w00 * lin[j0, i0, 1] + w01 * lin[j0, i0 + 1, 1] + w10 * lin[j0 + 1, i0, 1] + w11 * lin[j0 + 1, i0 + 1, 1]
-        b += w00 * lin[j0, i0, 2] + w01 * lin[j0, i0 + 1, 2] + w10 * lin[j0 + 1, i0, 2] + w11 * lin[j0 + 1, i0 + 1, 2]
-    ik = np.float32(1.0 / k)
-    return r * ik, g * ik, b * ik
+def _h32(x):
+    """lowbias32 integer hash (a bijection of 32-bit words, good avalanche); x: uint64 < 2^32
+    (numba widens 32-bit integer arithmetic to 64 bits, hence the masks)."""
+    x ^= x >> np.uint64(16)
+    x = (x * np.uint64(0x7FEB352D)) & _M32
+    x ^= x >> np.uint64(15)
+    x = (x * np.uint64(0x846CA68B)) & _M32
+    x ^= x >> np.uint64(16)
+    return x
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
-def blur_linear(lin, A, k, out):
-    """Motion blur only (float32 (H, W, 3) out): the mean of the k sub-pose warps A of lin."""
-    H, W = lin.shape[0], lin.shape[1]
-    for y in range(H):
-        for x in range(W):
-            r, g, b = _blurred(lin, A, k, x, y, W, H)
-            out[y, x, 0] = r
-            out[y, x, 1] = g
-            out[y, x, 2] = b
+def finish_frame(lin, exposure, key, shot, read, lut, out, meter_step):
+    """One pass from the linear (blurred) frame to 8 bits: exposure, sensor noise
+    (σ² = shot·e + read², drawn fresh per pixel, channel and ``key``), clipping and the tone
+    curve. Returns the camera's meter reading: centre-weighted mean luminance of the exposed
+    (clipped, noise-free) frame.
 
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
-def blur_finish_frame(lin, A, k, exposure, key, shot, read, lut, out, meter_step):
-    """One pass from the linear frame to 8 bits: motion blur (k sub-pose warps A, see
-    :func:`_blurred`), exposure, sensor noise (σ² = shot·e + read², fresh per pixel, channel and
-    ``key`` from a counter-based generator), clipping and the tone curve. Returns the camera's
-    meter reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame."""
+    The noise is a counter-based generator: two 32-bit hashes of (value index, key) give four
+    16-bit uniforms whose sum (Irwin-Hall), rescaled, is a unit-variance normal deviate (exact
+    mean and variance, tails cut at ±3.46σ); the same key gives the same noise, another key
+    independent noise. Integer hashing of a whole row vectorises (SIMD), unlike a noise bank."""
     H, W = lin.shape[0], lin.shape[1]
-    msum = 0.0
-    mw = 0.0
-    cx = 0.5 * W
-    cy = 0.5 * H
-    sig2 = 2.0 * (0.3 * W) ** 2
+    n = W * 3
+    buf = np.empty(n, np.float32)
     r2 = np.float32(read * read)
     shot32 = np.float32(shot)
     ex = np.float32(exposure)
     noisy = shot > 0.0 or read > 0.0
     scale = np.float32(LUT_SIZE - 1)
-    ukey = _mix64(np.uint64(key))
+    uk = _mix64(np.uint64(key))
+    k1 = uk & _M32
+    k2 = uk >> np.uint64(32)
+    m16 = np.uint64(0xFFFF)
+    s16 = np.uint64(16)
+    inv = np.float32(1.0 / 65536.0)
+    off = np.float32(2.0 - 2.0 / 65536.0)  # mean of the sum of four uniforms on {0, .., 65535}/65536
+    s3 = np.float32(1.7320508)  # 1 / sd of that sum
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    half = np.float32(0.5)
+    lin2 = lin.reshape(H, n)
+    out2 = out.reshape(H, n)
     for y in range(H):
-        meter_row = meter_step > 0 and y % meter_step == 0
-        base = np.uint64(y * W * 3)
-        for x in range(W):
-            r, g, b = _blurred(lin, A, k, x, y, W, H)
-            e0 = max(r * ex, np.float32(0.0))
-            e1 = max(g * ex, np.float32(0.0))
-            e2 = max(b * ex, np.float32(0.0))
-            if noisy:
-                c = base + np.uint64(3 * x)
-                n0 = e0 + math.sqrt(shot32 * e0 + r2) * _gauss(ukey, c)
-                n1 = e1 + math.sqrt(shot32 * e1 + r2) * _gauss(ukey, c + np.uint64(1))
-                n2 = e2 + math.sqrt(shot32 * e2 + r2) * _gauss(ukey, c + np.uint64(2))
-            else:
-                n0, n1, n2 = e0, e1, e2
-            out[y, x, 0] = lut[int(min(max(n0, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
-            out[y, x, 1] = lut[int(min(max(n1, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
-            out[y, x, 2] = lut[int(min(max(n2, np.float32(0.0)), np.float32(1.0)) * scale + np.float32(0.5))]
-            if meter_row and x % meter_step == 0:
+        base = np.uint64(y * n)
+        if noisy:
+            for i in range(n):
+                e = max(lin2[y, i] * ex, zero)
+                c = base + np.uint64(i)
+                h1 = _h32(c ^ k1)
+                h2 = _h32(((c ^ k2) + np.uint64(0x9E3779B9)) & _M32)
+                g = (np.float32(h1 & m16) + np.float32(h1 >> s16) + np.float32(h2 & m16)
+                     + np.float32(h2 >> s16))
+                v = e + math.sqrt(shot32 * e + r2) * ((g * inv - off) * s3)
+                buf[i] = min(max(v, zero), one) * scale + half
+        else:
+            for i in range(n):
+                buf[i] = min(max(lin2[y, i] * ex, zero), one) * scale + half
+        for i in range(n):
+            out2[y, i] = lut[int(buf[i])]
+    msum = 0.0
+    mw = 0.0
+    cx = 0.5 * W
+    cy = 0.5 * H
+    sig2 = 2.0 * (0.3 * W) ** 2
+    if meter_step > 0:
+        for y in range(0, H, meter_step):
+            for x in range(0, W, meter_step):
                 wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
-                lum = 0.2126 * min(e0, 1.0) + 0.7152 * min(e1, 1.0) + 0.0722 * min(e2, 1.0)
+                lum = (0.2126 * min(max(lin[y, x, 0] * exposure, 0.0), 1.0)
+                       + 0.7152 * min(max(lin[y, x, 1] * exposure, 0.0), 1.0)
+                       + 0.0722 * min(max(lin[y, x, 2] * exposure, 0.0), 1.0))
                 msum += wgt * lum
                 mw += wgt
     return msum / mw if mw > 0 else 0.0
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def rgb_to_yuvj420(img, out):
+    """8-bit RGB (H, W, 3) to full-range (JPEG/JFIF) BT.601 YCbCr 4:2:0 planes, stacked as the
+    (H·3/2, W) uint8 array of PyAV's ``yuvj420p`` (chroma: mean of each 2x2 block), which the
+    M-JPEG encoder takes without a colour conversion of its own."""
+    H, W = img.shape[0], img.shape[1]
+    h2, w2 = H // 2, W // 2
+    flat = out.reshape(-1)
+    ou = H * W
+    ov = ou + h2 * w2
+    for y2 in range(h2):
+        for x2 in range(w2):
+            cb = np.float32(0.0)
+            cr = np.float32(0.0)
+            for dy in range(2):
+                y = 2 * y2 + dy
+                for dx in range(2):
+                    x = 2 * x2 + dx
+                    r = np.float32(img[y, x, 0])
+                    g = np.float32(img[y, x, 1])
+                    b = np.float32(img[y, x, 2])
+                    flat[y * W + x] = np.uint8(np.float32(0.299) * r + np.float32(0.587) * g
+                                               + np.float32(0.114) * b + np.float32(0.5))
+                    cb += np.float32(-0.168736) * r - np.float32(0.331264) * g + np.float32(0.5) * b
+                    cr += np.float32(0.5) * r - np.float32(0.418688) * g - np.float32(0.081312) * b
+            iu = y2 * w2 + x2
+            flat[ou + iu] = np.uint8(min(max(np.float32(0.25) * cb + np.float32(128.5), np.float32(0.0)), np.float32(255.0)))
+            flat[ov + iu] = np.uint8(min(max(np.float32(0.25) * cr + np.float32(128.5), np.float32(0.0)), np.float32(255.0)))
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
@@ -451,8 +432,6 @@ class SliceRenderer:
         self._WI = np.empty((n, n, 3), np.float64)
         self._WO = np.empty((n, n, 3), np.float64)
         self._F = np.empty((n, n), np.float32)
-        self._A = np.zeros((12, 2, 3), np.float64)
-        self._k = 0
         # coarse board shading grid
         self.g_half = 110.0
         self.g_p = 4.0
@@ -513,41 +492,49 @@ class SliceRenderer:
 
     def render_lin(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
         """Linear camera RGB of a frame (float32 (H, W, 3), a reused buffer), motion blur included."""
-        lin = self._render_sharp(sl, frame, tex, shutter=shutter, C_L=C_L)
-        if self._k == 0:
-            return lin
-        blur_linear(lin, self._A, self._k, self.acc)
-        return self.acc
+        lin, k = self._render_blurred(sl, frame, tex, shutter=shutter, C_L=C_L)
+        if k > 1:
+            np.multiply(lin, np.float32(1.0 / k), out=lin)
+        return lin
 
-    def _render_sharp(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
-        """The mid-exposure (sharp) linear frame into self.lin; sets the blur's sub-pose warps."""
+    def _render_blurred(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None):
+        """(S, k): the sum S of the k sub-pose images over the exposure (self.lin) and k.
+
+        Motion blur: the frame is the mean of k images at equally spaced times over the shutter
+        time (sub-poses at most 2 px apart at the black ring; k a power of two). The first is
+        rendered by the pixel kernel; the others are board-plane warps of it (the arm's rotation
+        about the board axis makes the map from sub-pose j to sub-pose 0 the j-th power of one
+        map T_1, affine to < 0.01 px over the frame), summed by doubling: g <- g + g∘T_(2^i),
+        i.e. log2(k) warps instead of k - 1."""
         R, t, C, L = self.pose(sl, frame)
         if C_L is not None:
             C, L = C_L
-        Hb, Hs = plane_homographies(self.scene, R, t)
         S4 = self.board_shading(C, L)
+        maps, k, R0, t0 = self._blur(sl, frame, shutter, R, t) if shutter > 0 else ([], 1, R, t)
+        self.last_subframes = k
+        Hb, Hs = plane_homographies(self.scene, R0, t0)
         render_linear(self.XN, self.YN, Hb, Hs, self.scene.rig.board.sample_size_mm / 2,
                       self.alb, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
                       tex, self.s_half, self.s_p, self.scene.colour, self.lin)
-        self._k = 0
-        if shutter > 0:
-            self._blur(sl, frame, shutter, R, t)
-        return self.lin
+        for M in maps:  # self.lin(q) += self.lin(M q)
+            cv2.warpAffine(self.lin, M, (self.W, self.H), dst=self.acc,
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            cv2.add(self.lin, self.acc, dst=self.lin)
+        return self.lin, k
 
-    def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray) -> None:
-        """Sub-pose warps of the motion blur over the exposure (board-plane homographies, affine
-        to < 0.01 px): sets self._A[:k] (output pixel -> sharp-frame pixel) and self._k (0: none).
-        The blurred frame is the mean of the k warped sharp frames."""
+    def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray):
+        """The blur's sub-poses: (maps, k, R0, t0): the affine maps T_(2^i) (pixel of sub-pose
+        2^i -> pixel of sub-pose 0, i < log2 k), k and the pose of the first sub-pose."""
         s = self.scene.settings
         K = self.scene.K
         Kinv = np.linalg.inv(K)
-        to_board = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
         t_mid = frame / s.fps
+        # blur extent at the outer corners of the black ring (what processing looks at), in px
+        to_board = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
         Ms = []
         for tj in (t_mid - shutter / 2, t_mid + shutter / 2):
             Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
             Ms.append(K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv)
-        # blur extent at the outer corners of the black ring (what processing looks at), in px
         b = self.scene.rig.board.black_outer_mm
         X = np.array([[-b, -b, 1], [b, -b, 1], [b, b, 1], [-b, b, 1.0]]).T
         M0 = K @ np.column_stack([R[:, 0], R[:, 1], t])
@@ -557,23 +544,26 @@ class SliceRenderer:
         p1 = Ms[1] @ q
         blur_px = float(np.max(np.hypot(*(p0[:2] / p0[2] - p1[:2] / p1[2]))))
         self.last_blur_px = blur_px
-        k = int(min(12, math.ceil(blur_px / 2.0) + 1))  # sub-poses at most 2 px apart at the black ring
-        self.last_subframes = k
         if blur_px < 0.2:
-            return
+            return [], 1, R, t
+        k = 1
+        while k < 16 and blur_px / k > 2.0:  # sub-poses at most 2 px apart at the black ring
+            k *= 2
+        k = max(k, 2)
+        times = t_mid + shutter * ((np.arange(k) + 0.5) / k - 0.5)
+        R0, t0, _ = camera_pose(self.scene, sl, float(times[0]), frame)
+        P0 = K @ np.column_stack([R0[:, 0], R0[:, 1], t0])
         gx, gy = np.meshgrid(np.linspace(0, self.W - 1, 5), np.linspace(0, self.H - 1, 5))
         grid = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
-        for j in range(k):
-            tj = t_mid + shutter * ((j + 0.5) / k - 0.5)
-            Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
-            M = K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv
-            # the sub-pose motion is a fraction of a degree: its homography is affine to < 0.01 px
-            # over the frame, and an affine warp is twice as fast
-            q = M @ grid
-            A = np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T
-            # the sub-pose image at pixel p shows the sharp frame at A^-1 p
-            self._A[j] = cv2.invertAffineTransform(A)
-        self._k = k
+        maps = []
+        step = 1
+        while step < k:
+            Rj, tvj, _ = camera_pose(self.scene, sl, float(times[step]), frame)
+            T = P0 @ np.linalg.inv(K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]))  # sub-pose step -> 0
+            q = T @ grid
+            maps.append(np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T)
+            step *= 2
+        return maps, k, R0, t0
 
     def render(self, sl: SliceTruth, frame: int, tex: NDArray, *, exposure: float, shutter: float,
                noise: bool = True, noise_offset: tuple[int, int] = (0, 0), noise_key: int | None = None,
@@ -582,13 +572,13 @@ class SliceRenderer:
 
         The sensor noise is drawn fresh from a counter-based generator keyed by ``noise_key`` (or,
         if None, by ``noise_offset``): the same key gives the same noise, distinct keys independent
-        noise. Blur, exposure, noise and the tone curve are one pass (blur_finish_frame)."""
+        noise. Exposure, noise and the tone curve are one pass (finish_frame)."""
         s = self.scene.settings
-        lin = self._render_sharp(sl, frame, tex, shutter=shutter, C_L=C_L)
+        lin, k = self._render_blurred(sl, frame, tex, shutter=shutter, C_L=C_L)
         if noise_key is None:
             noise_key = (int(noise_offset[0]) * 1_000_003 + int(noise_offset[1])) & (2**62 - 1)
         key = (self.noise_seed ^ int(noise_key)) & (2**63 - 1)
-        meter = blur_finish_frame(lin, self._A, self._k, float(exposure), key,
+        meter = finish_frame(lin, float(exposure) / k, key,
                                   float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
                                   self.lut, self.out_u8, 4)
         return self.out_u8, float(meter)

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from btfscan.geometry import vectors_to_angles, wrap_degrees
+from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, vectors_to_angles, wrap_degrees
 from btfscan.io._capture import Rig, SliceEntry
 
 
@@ -29,7 +29,7 @@ class GantrySettings:
     seconds_per_slice: float = 30.0
     fps: float = 30.0
     resolution: tuple[int, int] = (1280, 720)
-    arm_offset_deg: float = 120.0
+    arm_offset_deg: float = DEFAULT_ARM_OFFSET_DEG
     seed: int = 0
     camera_distance_mm: float = 250.0
     light_distance_mm: float = 250.0
