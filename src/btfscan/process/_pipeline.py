@@ -230,7 +230,9 @@ class FrameGeometry:
     phi_v_board: float
 
 
-def _measure_frames(path, frames, cam, und, layout, label, progress) -> dict[int, FrameGeometry | str]:
+def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None) -> dict[int, FrameGeometry | str]:
+    """Border, pose and camera azimuth of each frame (or the reason it failed). ``predict(frame)``,
+    the azimuth expected from the arm's rotation, settles an ambiguous orientation dot."""
     out: dict[int, FrameGeometry | str] = {}
     if len(frames) == 0:
         return out
@@ -238,14 +240,21 @@ def _measure_frames(path, frames, cam, und, layout, label, progress) -> dict[int
     for k, img in zip(frames, imgs):
         g = und(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
         try:
-            det = detect_border(g, layout, cam.K, label=f"{label} frame {k}")
+            det = detect_border(g, layout, cam.K, label=f"{label} frame {k}", allow_ambiguous=predict is not None)
         except BtfscanError as exc:
             out[int(k)] = str(exc)
             continue
-        rvec, tvec = solve_pose(det.corners, layout, cam.K)
-        C = camera_centre(rvec, tvec)
-        phi = float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)
-        out[int(k)] = FrameGeometry(int(k), det.corners, rvec, tvec, phi)
+        options = [det.corners] if det.alternative is None else [det.corners, det.alternative]
+        poses = []
+        for corners in options:
+            rvec, tvec = solve_pose(corners, layout, cam.K)
+            C = camera_centre(rvec, tvec)
+            poses.append((corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)))
+        if len(poses) > 1:
+            expected = float(predict(int(k)))
+            poses.sort(key=lambda p: abs(float(circular_difference(p[3], expected))))
+        corners, rvec, tvec, phi = poses[0]
+        out[int(k)] = FrameGeometry(int(k), corners, rvec, tvec, phi)
     return out
 
 
@@ -285,12 +294,14 @@ def _select_slice(capture, entry, path, scan: FrameScan, cam, und, layout, setti
                                 n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg,
                                 dark=settings.dark, saturated=settings.saturated, label=label)
         new = [int(f) for f in sel.frames if int(f) not in geo]
-        geo.update(_measure_frames(path, new, cam, und, layout, label, progress))
+        predict = (lambda k, _rot=rot: float(_rot.azimuth(k)))
+        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict))
         for _ in range(4):
             sel, need = _replace_failed(sel, geo, scan, settings, label)
             if not need:
                 break
-            geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress))
+            geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress,
+                                       predict))
         good = [g for g in geo.values() if not isinstance(g, str)]
         if len(good) < 3:
             raise BtfscanError(f"{label}: the border was found in only {len(good)} frames")

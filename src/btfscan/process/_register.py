@@ -70,6 +70,9 @@ class BorderDetection:
     lines: NDArray[np.float64]  # (4, 3) normalised lines a·x + b·y + c = 0 (top, right, bottom, left)
     rotation: int  # quarter turns applied to the clockwise corner order to match the dot
     dot_contrast: float
+    # when the dot is ambiguous (allow_ambiguous=True): the corners of the runner-up orientation,
+    # for the caller to decide with a prior such as the fitted rotation of the arm
+    alternative: NDArray[np.float64] | None = None
 
 
 def texel_grid_mm(size: int | tuple[int, int], pitch_mm: float, origin_mm=(0.0, 0.0)):
@@ -241,6 +244,7 @@ def detect_border(
     *,
     label: str = "frame",
     response: str | None = "srgb",
+    allow_ambiguous: bool = False,
 ) -> BorderDetection:
     """Find the border's outer corners in an undistorted 8-bit gray frame and orient them by the dot.
 
@@ -299,12 +303,15 @@ def detect_border(
     srt = np.sort(scores)
     if srt[-1] < 15.0:
         raise BtfscanError(f"{label}: the orientation dot was not found next to the border (contrast {srt[-1]:.0f})")
-    if srt[-2] > 0.5 * srt[-1]:
+    alternative = None
+    if srt[-2] > 0.5 * srt[-1] and allow_ambiguous:
+        alternative = np.roll(corners, -int(np.argsort(scores)[-2]), axis=0)
+    elif srt[-2] > 0.5 * srt[-1]:
         raise BtfscanError(f"{label}: the orientation is ambiguous (two sides look like the dot: "
                            f"contrast {srt[-1]:.0f} and {srt[-2]:.0f})")
     corners = np.roll(corners, -r, axis=0)
     lines = np.roll(lines, -r, axis=0)
-    return BorderDetection(corners, lines, r, float(srt[-1] - srt[-2]))
+    return BorderDetection(corners, lines, r, float(srt[-1] - srt[-2]), alternative)
 
 
 # --------------------------------------------------------------------------------------------

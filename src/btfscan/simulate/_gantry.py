@@ -242,7 +242,7 @@ def _init_worker(settings: GantrySettings, rig: Rig, material: str, root: Path, 
     W, H = settings.resolution
     px_per_mm = settings.focal_px / settings.camera_distance_mm
     _STATE.update(scene=scene, material=load_material(material, seed=settings.seed), black=black_reference_brdf(),
-                  grid=undistorted_grid(scene.K, scene.dist, W, H),
+                  grid=tuple(g.astype(np.float32) for g in undistorted_grid(scene.K, scene.dist, W, H)),
                   board=board_textures(scene, min(0.75 / px_per_mm, 0.25)), root=root, counter=counter)
 
 

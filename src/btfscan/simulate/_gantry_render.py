@@ -5,8 +5,14 @@ light and view vectors of the point light and the camera at finite distance, bor
 LED falloff), the board's shading (white/chart Lambertian, black material from the UTIA table)
 is computed on a coarse grid, and one fused kernel maps every pixel (distorted -> normalised
 camera coordinates -> board plane / sample plane by homographies, with the border occluding the
-sample and antialiased border edges), averages sub-poses over the shutter time (motion blur),
-applies the camera colour matrix, exposure, sensor noise and the tone curve to 8 bits.
+sample and antialiased border edges) and applies the camera colour matrix. Motion blur sums k
+sub-pose images (warps of the first, by doubling: log2 k warps); one more pass applies exposure,
+sensor noise (counter-based generator, fresh per frame) and the tone curve to 8 bits.
+
+Speed (720p, CPU ms per frame on the shared 2-core machine, see benchmarks/bench_simulate.py):
+float32 rays and a 16-bit board texture halve the pixel kernel's memory traffic; per-texel
+sample geometry, texture blending, noise + tone curve and RGB -> YCbCr 4:2:0 for the encoder are
+single numba passes.
 """
 
 from __future__ import annotations
@@ -104,10 +110,15 @@ def _lerp4(T, u, v):
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _board_value(bx, by, alb, b_half, b_p, base_alb, S4, g_half, g_p):
-    """Radiance of the board at (bx, by): albedo x Lambert shading + black fraction x black shading."""
+    """Radiance of the board at (bx, by): albedo x Lambert shading + black fraction x black shading.
+
+    alb: the board texture in 16-bit fixed point (value x 65535; half the memory traffic)."""
     sl, s1, s2, s3 = _lerp4(S4, (bx + g_half) / g_p, (g_half - by) / g_p)
     if abs(bx) < b_half and abs(by) < b_half:
         ar, ag, ab, bf = _lerp4(alb, (bx + b_half) / b_p - 0.5, (b_half - by) / b_p - 0.5)
+        q = 1.0 / 65535.0
+        sl *= q
+        bf *= q
         return ar * sl + bf * s1, ag * sl + bf * s2, ab * sl + bf * s3
     return base_alb[0] * sl, base_alb[1] * sl, base_alb[2] * sl
 
@@ -411,12 +422,16 @@ class SliceRenderer:
         self.black = black
         W, H = s.resolution
         self.W, self.H = W, H
-        self.XN, self.YN = grid if grid is not None else undistorted_grid(scene.K, scene.dist, W, H)
+        XN, YN = grid if grid is not None else undistorted_grid(scene.K, scene.dist, W, H)
+        # float32 rays: half the memory traffic of the pixel kernel (1e-4 px of precision)
+        self.XN = np.ascontiguousarray(XN, dtype=np.float32)
+        self.YN = np.ascontiguousarray(YN, dtype=np.float32)
         px_per_mm = s.focal_px / s.camera_distance_mm
         if board is None:
             board = board_textures(scene, min(0.75 / px_per_mm, 0.25))
         self.alb, self.b_half = board
         self.b_p = 2 * self.b_half / self.alb.shape[1]
+        self.alb16 = np.ascontiguousarray(np.round(np.clip(self.alb, 0, 1) * 65535.0).astype(np.uint16))
         self.base_alb = np.full(3, s.base_albedo)
         # sample texture grid (material frame), about one camera pixel per texel
         self.s_p = float(s.render_pitch_mm or max(0.0747, min(1.0 / px_per_mm, 1.0)))
@@ -514,7 +529,7 @@ class SliceRenderer:
         self.last_subframes = k
         Hb, Hs = plane_homographies(self.scene, R0, t0)
         render_linear(self.XN, self.YN, Hb, Hs, self.scene.rig.board.sample_size_mm / 2,
-                      self.alb, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
+                      self.alb16, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
                       tex, self.s_half, self.s_p, self.scene.colour, self.lin)
         for M in maps:  # self.lin(q) += self.lin(M q)
             cv2.warpAffine(self.lin, M, (self.W, self.H), dst=self.acc,
