@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import tempfile
 import threading
@@ -55,25 +54,14 @@ def _one(seconds: float, work: Path) -> dict:
 
     s = GantrySettings(seconds_per_slice=seconds, truth_size=0)
     out = work / f"capture_{seconds:g}s"
-
-    def cpu() -> float:  # this process and its finished children (the spawned render workers)
-        a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-        return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
-
     t0 = time.perf_counter()
-    c0 = cpu()
-    load0 = os.getloadavg()[0]
     with _PeakRSS() as mem:
         simulate(MATERIAL, out, settings=s, progress=False)
     wall = time.perf_counter() - t0
-    cpu_s = cpu() - c0
     frames = 8 * s.frames_per_slice
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     shutil.rmtree(out, ignore_errors=True)
-    # CPU seconds are the robust number on a shared machine: cpu_s / 2 is the wall time on 2 free cores
     return {"seconds_per_slice": seconds, "frames": frames, "wall_s": round(wall, 2),
-            "cpu_s": round(cpu_s, 1), "cpu_ms_per_frame": round(1000 * cpu_s / frames, 1),
-            "load_avg_1min_at_start": load0,
             "frames_per_s": round(frames / wall, 2), "peak_rss_gb": round(mem.peak / 1e9, 3),
             "capture_mb": round(size / 1e6, 1)}
 

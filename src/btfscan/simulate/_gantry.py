@@ -40,8 +40,6 @@ from btfscan.simulate._gantry_render import (
     SliceRenderer,
     board_textures,
     encode_response,
-    lerp_textures,
-    rgb_to_yuvj420,
     undistorted_grid,
 )
 from btfscan.simulate._gantry_scene import (
@@ -168,8 +166,6 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
         return key_cache[k]
 
     tex = None
-    tex_buf = None
-    yuv = None
     try:
         exposure = s.fixed_exposure
         first = frames[0] if len(frames) else 0
@@ -188,17 +184,11 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             else:
                 Tb = key_texture(kb)
                 a = (f - ka) / (kb - ka)
-                if tex_buf is None:
-                    tex_buf = np.empty_like(Ta)
-                lerp_textures(Ta, Tb, a, tex_buf)
-                tex = tex_buf
-            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s,
-                                         noise_key=int(rng.integers(0, 2**62)))
+                tex = Ta + np.float32(a) * (Tb - Ta)
+            off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
+            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s, noise_offset=off)
             if stream is not None:
-                if yuv is None:
-                    yuv = np.empty((img.shape[0] * 3 // 2, img.shape[1]), np.uint8)
-                rgb_to_yuvj420(img, yuv)  # the encoder's pixel format: no conversion in libswscale
-                vf = av.VideoFrame.from_ndarray(yuv, format="yuvj420p")
+                vf = av.VideoFrame.from_ndarray(img, format="rgb24")
                 for pkt in stream.encode(vf):
                     container.mux(pkt)
             t = f / s.fps
@@ -242,7 +232,7 @@ def _init_worker(settings: GantrySettings, rig: Rig, material: str, root: Path, 
     W, H = settings.resolution
     px_per_mm = settings.focal_px / settings.camera_distance_mm
     _STATE.update(scene=scene, material=load_material(material, seed=settings.seed), black=black_reference_brdf(),
-                  grid=tuple(g.astype(np.float32) for g in undistorted_grid(scene.K, scene.dist, W, H)),
+                  grid=undistorted_grid(scene.K, scene.dist, W, H),
                   board=board_textures(scene, min(0.75 / px_per_mm, 0.25)), root=root, counter=counter)
 
 
@@ -307,7 +297,7 @@ def render_calibration(scene: Scene, grid, out_dir: Path) -> list[dict]:
         lin = lin + np.sqrt(s.noise_shot * lin + s.noise_read**2) * rng.standard_normal(lin.shape)
         img = np.clip(np.floor(255 * encode_response(lin, lut_resp) + 0.5), 0, 255).astype(np.uint8)
         name = f"calib_{v:02d}.png"
-        cv2.imwrite(str(out_dir / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(out_dir / name), img[..., ::-1])
         rvec = cv2.Rodrigues(Rb)[0].ravel()
         poses.append({"file": name, "rvec": [float(x) for x in rvec], "tvec": [float(x) for x in origin]})
     return poses
@@ -377,13 +367,12 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
     write_utia_brdf(black, tmp / "targets" / "black.brdf")
     shutil.copy(default_chart_path(), tmp / "targets" / "chart.toml")
     scene = build_scene(s, rig)
+    grid = undistorted_grid(scene.K, scene.dist, W, H)
     n_total = s.frames_per_slice * len(rig.slices)
     results: dict[int, dict] = {}
     counter = mp.get_context("spawn").Value("l", 0)
     workers = max(1, min(int(s.workers), len(rig.slices), os.cpu_count() or 1))
-    calib_dir = tmp / rig.calibration.path
     if workers == 1:
-        grid = undistorted_grid(scene.K, scene.dist, W, H)
         px_per_mm = s.focal_px / s.camera_distance_mm
         _STATE.update(scene=scene, material=mat, black=black, grid=grid, root=tmp, counter=counter,
                       board=board_textures(scene, min(0.75 / px_per_mm, 0.25)))
@@ -394,15 +383,12 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
             for k in range(len(rig.slices)):
                 results[k] = _worker(k)[1]
                 bar.update(counter.value - bar.n)
-            calib_poses = render_calibration(scene, grid, calib_dir)
         else:
             # spawned workers (a forked OpenCV thread pool can deadlock) rebuild the same scene
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=_init_worker,
                           initargs=(s, rig, material, tmp, counter)) as pool:
                 pending = pool.imap_unordered(_worker, range(len(rig.slices)))
-                # the calibration stills are rendered here while the workers start and render
-                calib_poses = render_calibration(scene, undistorted_grid(scene.K, scene.dist, W, H), calib_dir)
                 done = 0
                 while done < len(rig.slices):
                     try:
@@ -413,6 +399,8 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                         pass
                     bar.update(counter.value - bar.n)
         bar.update(counter.value - bar.n)
+        calib_dir = tmp / rig.calibration.path
+        calib_poses = render_calibration(scene, grid, calib_dir)
         elapsed = time.perf_counter() - t_start
         if s.write_truth:
             (tmp / "truth").mkdir()

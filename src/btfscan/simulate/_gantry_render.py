@@ -5,14 +5,8 @@ light and view vectors of the point light and the camera at finite distance, bor
 LED falloff), the board's shading (white/chart Lambertian, black material from the UTIA table)
 is computed on a coarse grid, and one fused kernel maps every pixel (distorted -> normalised
 camera coordinates -> board plane / sample plane by homographies, with the border occluding the
-sample and antialiased border edges) and applies the camera colour matrix. Motion blur sums k
-sub-pose images (warps of the first, by doubling: log2 k warps); one more pass applies exposure,
-sensor noise (counter-based generator, fresh per frame) and the tone curve to 8 bits.
-
-Speed (720p, CPU ms per frame on the shared 2-core machine, see benchmarks/bench_simulate.py):
-float32 rays and a 16-bit board texture halve the pixel kernel's memory traffic; per-texel
-sample geometry, texture blending, noise + tone curve and RGB -> YCbCr 4:2:0 for the encoder are
-single numba passes.
+sample and antialiased border edges), averages sub-poses over the shutter time (motion blur),
+applies the camera colour matrix, exposure, sensor noise and the tone curve to 8 bits.
 """
 
 from __future__ import annotations
@@ -110,15 +104,10 @@ def _lerp4(T, u, v):
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _board_value(bx, by, alb, b_half, b_p, base_alb, S4, g_half, g_p):
-    """Radiance of the board at (bx, by): albedo x Lambert shading + black fraction x black shading.
-
-    alb: the board texture in 16-bit fixed point (value x 65535; half the memory traffic)."""
+    """Radiance of the board at (bx, by): albedo x Lambert shading + black fraction x black shading."""
     sl, s1, s2, s3 = _lerp4(S4, (bx + g_half) / g_p, (g_half - by) / g_p)
     if abs(bx) < b_half and abs(by) < b_half:
         ar, ag, ab, bf = _lerp4(alb, (bx + b_half) / b_p - 0.5, (b_half - by) / b_p - 0.5)
-        q = 1.0 / 65535.0
-        sl *= q
-        bf *= q
         return ar * sl + bf * s1, ag * sl + bf * s2, ab * sl + bf * s3
     return base_alb[0] * sl, base_alb[1] * sl, base_alb[2] * sl
 
@@ -140,7 +129,7 @@ def render_linear(XN, YN, Hb, Hs, half_open, alb, b_half, b_p, base_alb, S4, g_h
     antialiased by the pixel's coverage (signed distance over the pixel footprint)."""
     H, W = XN.shape
     band = EDGE_BAND_MM
-    TS = 16  # tiles keep the texture fetches of neighbouring pixels in cache (16: fastest measured)
+    TS = 32  # tiles keep the texture fetches of neighbouring pixels in cache
     for ty in range(0, H, TS):
         for tx in range(0, W, TS):
             for y in range(ty, min(ty + TS, H)):
@@ -173,171 +162,35 @@ def render_linear(XN, YN, Hb, Hs, half_open, alb, b_half, b_p, base_alb, S4, g_h
                     out[y, x, 2] = colour[2, 0] * r + colour[2, 1] * g + colour[2, 2] * b
 
 
-_U64_1 = np.uint64(0x9E3779B97F4A7C15)
-_U64_2 = np.uint64(0xBF58476D1CE4E5B9)
-_U64_3 = np.uint64(0x94D049BB133111EB)
-
-
-@numba.njit(cache=True, inline="always")
-def _mix64(z):
-    """splitmix64 finaliser: a counter-based generator (independent streams per key and counter)."""
-    z = (z ^ (z >> np.uint64(30))) * _U64_2
-    z = (z ^ (z >> np.uint64(27))) * _U64_3
-    return z ^ (z >> np.uint64(31))
-
-
-_M32 = np.uint64(0xFFFFFFFF)
-
-
-@numba.njit(cache=True, fastmath=True, inline="always")
-def _h32(x):
-    """lowbias32 integer hash (a bijection of 32-bit words, good avalanche); x: uint64 < 2^32
-    (numba widens 32-bit integer arithmetic to 64 bits, hence the masks)."""
-    x ^= x >> np.uint64(16)
-    x = (x * np.uint64(0x7FEB352D)) & _M32
-    x ^= x >> np.uint64(15)
-    x = (x * np.uint64(0x846CA68B)) & _M32
-    x ^= x >> np.uint64(16)
-    return x
-
-
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
-def finish_frame(lin, exposure, key, shot, read, lut, out, meter_step):
-    """One pass from the linear (blurred) frame to 8 bits: exposure, sensor noise
-    (σ² = shot·e + read², drawn fresh per pixel, channel and ``key``), clipping and the tone
-    curve. Returns the camera's meter reading: centre-weighted mean luminance of the exposed
-    (clipped, noise-free) frame.
-
-    The noise is a counter-based generator: two 32-bit hashes of (value index, key) give four
-    16-bit uniforms whose sum (Irwin-Hall), rescaled, is a unit-variance normal deviate (exact
-    mean and variance, tails cut at ±3.46σ); the same key gives the same noise, another key
-    independent noise. Integer hashing of a whole row vectorises (SIMD), unlike a noise bank."""
+def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
+    """Exposure, sensor noise, clipping and the tone curve to 8 bits; returns the camera's meter
+    reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame."""
     H, W = lin.shape[0], lin.shape[1]
-    n = W * 3
-    buf = np.empty(n, np.float32)
-    r2 = np.float32(read * read)
-    shot32 = np.float32(shot)
-    ex = np.float32(exposure)
-    noisy = shot > 0.0 or read > 0.0
-    scale = np.float32(LUT_SIZE - 1)
-    uk = _mix64(np.uint64(key))
-    k1 = uk & _M32
-    k2 = uk >> np.uint64(32)
-    m16 = np.uint64(0xFFFF)
-    s16 = np.uint64(16)
-    inv = np.float32(1.0 / 65536.0)
-    off = np.float32(2.0 - 2.0 / 65536.0)  # mean of the sum of four uniforms on {0, .., 65535}/65536
-    s3 = np.float32(1.7320508)  # 1 / sd of that sum
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
-    half = np.float32(0.5)
-    lin2 = lin.reshape(H, n)
-    out2 = out.reshape(H, n)
-    for y in range(H):
-        base = np.uint64(y * n)
-        if noisy:
-            for i in range(n):
-                e = max(lin2[y, i] * ex, zero)
-                c = base + np.uint64(i)
-                h1 = _h32(c ^ k1)
-                h2 = _h32(((c ^ k2) + np.uint64(0x9E3779B9)) & _M32)
-                g = (np.float32(h1 & m16) + np.float32(h1 >> s16) + np.float32(h2 & m16)
-                     + np.float32(h2 >> s16))
-                v = e + math.sqrt(shot32 * e + r2) * ((g * inv - off) * s3)
-                buf[i] = min(max(v, zero), one) * scale + half
-        else:
-            for i in range(n):
-                buf[i] = min(max(lin2[y, i] * ex, zero), one) * scale + half
-        for i in range(n):
-            out2[y, i] = lut[int(buf[i])]
     msum = 0.0
     mw = 0.0
     cx = 0.5 * W
     cy = 0.5 * H
     sig2 = 2.0 * (0.3 * W) ** 2
-    if meter_step > 0:
-        for y in range(0, H, meter_step):
-            for x in range(0, W, meter_step):
+    r2 = read * read
+    scale = LUT_SIZE - 1
+    for y in range(H):
+        meter_row = meter_step > 0 and y % meter_step == 0
+        for x in range(W):
+            for ch in range(3):
+                e = lin[y, x, ch] * exposure
+                if e < 0.0:
+                    e = 0.0
+                e2 = e + math.sqrt(shot * e + r2) * bank[y + oy, x + ox, ch]
+                e2 = min(max(e2, 0.0), 1.0)
+                out[y, x, ch] = lut[int(e2 * scale + 0.5)]
+            if meter_row and x % meter_step == 0:
                 wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
-                lum = (0.2126 * min(max(lin[y, x, 0] * exposure, 0.0), 1.0)
-                       + 0.7152 * min(max(lin[y, x, 1] * exposure, 0.0), 1.0)
-                       + 0.0722 * min(max(lin[y, x, 2] * exposure, 0.0), 1.0))
+                lum = (0.2126 * min(lin[y, x, 0] * exposure, 1.0) + 0.7152 * min(lin[y, x, 1] * exposure, 1.0)
+                       + 0.0722 * min(lin[y, x, 2] * exposure, 1.0))
                 msum += wgt * lum
                 mw += wgt
     return msum / mw if mw > 0 else 0.0
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
-def rgb_to_yuvj420(img, out):
-    """8-bit RGB (H, W, 3) to full-range (JPEG/JFIF) BT.601 YCbCr 4:2:0 planes, stacked as the
-    (H·3/2, W) uint8 array of PyAV's ``yuvj420p`` (chroma: mean of each 2x2 block), which the
-    M-JPEG encoder takes without a colour conversion of its own."""
-    H, W = img.shape[0], img.shape[1]
-    h2, w2 = H // 2, W // 2
-    flat = out.reshape(-1)
-    ou = H * W
-    ov = ou + h2 * w2
-    for y2 in range(h2):
-        for x2 in range(w2):
-            cb = np.float32(0.0)
-            cr = np.float32(0.0)
-            for dy in range(2):
-                y = 2 * y2 + dy
-                for dx in range(2):
-                    x = 2 * x2 + dx
-                    r = np.float32(img[y, x, 0])
-                    g = np.float32(img[y, x, 1])
-                    b = np.float32(img[y, x, 2])
-                    flat[y * W + x] = np.uint8(np.float32(0.299) * r + np.float32(0.587) * g
-                                               + np.float32(0.114) * b + np.float32(0.5))
-                    cb += np.float32(-0.168736) * r - np.float32(0.331264) * g + np.float32(0.5) * b
-                    cr += np.float32(0.5) * r - np.float32(0.418688) * g - np.float32(0.081312) * b
-            iu = y2 * w2 + x2
-            flat[ou + iu] = np.uint8(min(max(np.float32(0.25) * cb + np.float32(128.5), np.float32(0.0)), np.float32(255.0)))
-            flat[ov + iu] = np.uint8(min(max(np.float32(0.25) * cr + np.float32(128.5), np.float32(0.0)), np.float32(255.0)))
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
-def sample_geometry(P, C, L, R, axis, led_pow, inv_half2, half_open, s_p, WI, WO, F):
-    """Per texel of the sample (points P (n, n, 3), board frame): unit light and view vectors in
-    the sample frame (rows of R are not used: wi_s = wi @ R), and F = irradiance × border shadow."""
-    n0, n1 = P.shape[0], P.shape[1]
-    ln2 = math.log(2.0)
-    for i in range(n0):
-        for j in range(n1):
-            px, py, pz = P[i, j, 0], P[i, j, 1], P[i, j, 2]
-            lx, ly, lz = L[0] - px, L[1] - py, L[2] - pz
-            r2 = lx * lx + ly * ly + lz * lz
-            rn = math.sqrt(r2)
-            lx, ly, lz = lx / rn, ly / rn, lz / rn
-            vx, vy, vz = C[0] - px, C[1] - py, C[2] - pz
-            vn = math.sqrt(vx * vx + vy * vy + vz * vz)
-            vx, vy, vz = vx / vn, vy / vn, vz / vn
-            for a in range(3):
-                WI[i, j, a] = lx * R[0, a] + ly * R[1, a] + lz * R[2, a]
-                WO[i, j, a] = vx * R[0, a] + vy * R[1, a] + vz * R[2, a]
-            # LED falloff (irradiance(), 1 at the origin): |L|² g(ψ) / r², ψ off the LED axis
-            cospsi = min(max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), -1.0), 1.0)
-            psi = math.degrees(math.acos(cospsi))
-            E = led_pow * math.exp(-ln2 * psi * psi * inv_half2) / r2
-            # border shadow: the ray to the LED leaves the board plane z = 0 outside the opening
-            t0 = -pz / (L[2] - pz)
-            qx = px + t0 * (L[0] - px)
-            qy = py + t0 * (L[1] - py)
-            m = max(abs(qx), abs(qy))
-            sh = min(max(0.5 + (half_open - m) / s_p, 0.0), 1.0)
-            F[i, j] = E * sh
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
-def lerp_textures(Ta, Tb, a, out):
-    """out = Ta + a (Tb - Ta) (float32, in one pass)."""
-    fa = np.float32(a)
-    Ta1 = Ta.reshape(-1)
-    Tb1 = Tb.reshape(-1)
-    o1 = out.reshape(-1)
-    for i in range(Ta1.shape[0]):
-        o1[i] = Ta1[i] + fa * (Tb1[i] - Ta1[i])
 
 
 # --------------------------------------------------------------------------------------------
@@ -422,16 +275,12 @@ class SliceRenderer:
         self.black = black
         W, H = s.resolution
         self.W, self.H = W, H
-        XN, YN = grid if grid is not None else undistorted_grid(scene.K, scene.dist, W, H)
-        # float32 rays: half the memory traffic of the pixel kernel (1e-4 px of precision)
-        self.XN = np.ascontiguousarray(XN, dtype=np.float32)
-        self.YN = np.ascontiguousarray(YN, dtype=np.float32)
+        self.XN, self.YN = grid if grid is not None else undistorted_grid(scene.K, scene.dist, W, H)
         px_per_mm = s.focal_px / s.camera_distance_mm
         if board is None:
             board = board_textures(scene, min(0.75 / px_per_mm, 0.25))
         self.alb, self.b_half = board
         self.b_p = 2 * self.b_half / self.alb.shape[1]
-        self.alb16 = np.ascontiguousarray(np.round(np.clip(self.alb, 0, 1) * 65535.0).astype(np.uint16))
         self.base_alb = np.full(3, s.base_albedo)
         # sample texture grid (material frame), about one camera pixel per texel
         self.s_p = float(s.render_pitch_mm or max(0.0747, min(1.0 / px_per_mm, 1.0)))
@@ -443,10 +292,7 @@ class SliceRenderer:
         self.X, self.Y = material.texel_centres((n, n), self.s_p, (0.0, 0.0))
         Xg, Yg = np.meshgrid(self.X, self.Y)
         R = scene.R_tilt
-        self.P = np.ascontiguousarray(scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1])  # board frame
-        self._WI = np.empty((n, n, 3), np.float64)
-        self._WO = np.empty((n, n, 3), np.float64)
-        self._F = np.empty((n, n), np.float32)
+        self.P = scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1]  # (n, n, 3) board frame
         # coarse board shading grid
         self.g_half = 110.0
         self.g_p = 4.0
@@ -454,8 +300,9 @@ class SliceRenderer:
         GX, GY = np.meshgrid(gx, gx[::-1])
         self.G = np.stack([GX, GY, np.zeros_like(GX)], -1)
         self.lut = response_lut(rig.camera.response)
-        self.noise_seed = int(np.random.default_rng([s.seed, 99]).integers(0, 2**62))
-        self.pad = 64  # range of the legacy ``noise_offset`` keys drawn per frame
+        rng = np.random.default_rng([s.seed, 99])
+        self.pad = 64
+        self.bank = rng.standard_normal((H + self.pad, W + self.pad, 3), dtype=np.float32)
         self.out_u8 = np.empty((H, W, 3), np.uint8)
         self.lin = np.empty((H, W, 3), np.float32)
         self.acc = np.empty((H, W, 3), np.float32)
@@ -466,22 +313,24 @@ class SliceRenderer:
         """Radiance of the sample in its own frame (n, n, 3) for camera centre C and LED L."""
         scene = self.scene
         P = self.P
-        C = np.asarray(C, np.float64)
-        L = np.asarray(L, np.float64)
-        wi_s = self._WI
-        wo_s = self._WO
-        F = self._F
-        axis = -L / np.linalg.norm(L)
-        half = scene.settings.led_beam_deg / 2
-        # per-texel light/view vectors in the sample frame, LED falloff (irradiance()) and the
-        # border's shadow (the board plane z = 0 outside the opening), in one numba pass
-        sample_geometry(P, C, L, scene.R_tilt, axis, float(L @ L), 1.0 / half**2,
-                        scene.rig.board.sample_size_mm / 2, self.s_p, wi_s, wo_s, F)
+        R = scene.R_tilt
+        wi = L - P
+        wi /= np.linalg.norm(wi, axis=-1, keepdims=True)
+        wo = C - P
+        wo /= np.linalg.norm(wo, axis=-1, keepdims=True)
+        wi_s = wi @ R
+        wo_s = wo @ R
+        E = irradiance(scene, L, P)
+        # shadow of the border (the board plane z = 0 outside the opening)
+        t0 = -P[..., 2] / (L[2] - P[..., 2])
+        Q = P[..., :2] + t0[..., None] * (L[:2] - P[..., :2])
+        m = np.maximum(np.abs(Q[..., 0]), np.abs(Q[..., 1]))
+        sh = np.clip(0.5 + (scene.rig.board.sample_size_mm / 2 - m) / self.s_p, 0.0, 1.0)
         if hasattr(self.material, "shade_frame"):
             img = self.material.shade_frame(wi_s, wo_s, X=self.X, Y=self.Y)
         else:
             img = self.material.shade(wi_s[None], wo_s[None], size=(self.s_n, self.s_n), pitch_mm=self.s_p)[0]
-        img *= F[..., None]
+        img *= (E * sh).astype(np.float32)[..., None]
         return img
 
     def board_shading(self, C: NDArray, L: NDArray) -> NDArray:
@@ -507,49 +356,30 @@ class SliceRenderer:
 
     def render_lin(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
         """Linear camera RGB of a frame (float32 (H, W, 3), a reused buffer), motion blur included."""
-        lin, k = self._render_blurred(sl, frame, tex, shutter=shutter, C_L=C_L)
-        if k > 1:
-            np.multiply(lin, np.float32(1.0 / k), out=lin)
-        return lin
-
-    def _render_blurred(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None):
-        """(S, k): the sum S of the k sub-pose images over the exposure (self.lin) and k.
-
-        Motion blur: the frame is the mean of k images at equally spaced times over the shutter
-        time (sub-poses at most 2 px apart at the black ring; k a power of two). The first is
-        rendered by the pixel kernel; the others are board-plane warps of it (the arm's rotation
-        about the board axis makes the map from sub-pose j to sub-pose 0 the j-th power of one
-        map T_1, affine to < 0.01 px over the frame), summed by doubling: g <- g + g∘T_(2^i),
-        i.e. log2(k) warps instead of k - 1."""
         R, t, C, L = self.pose(sl, frame)
         if C_L is not None:
             C, L = C_L
+        Hb, Hs = plane_homographies(self.scene, R, t)
         S4 = self.board_shading(C, L)
-        maps, k, R0, t0 = self._blur(sl, frame, shutter, R, t) if shutter > 0 else ([], 1, R, t)
-        self.last_subframes = k
-        Hb, Hs = plane_homographies(self.scene, R0, t0)
         render_linear(self.XN, self.YN, Hb, Hs, self.scene.rig.board.sample_size_mm / 2,
-                      self.alb16, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
+                      self.alb, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
                       tex, self.s_half, self.s_p, self.scene.colour, self.lin)
-        for M in maps:  # self.lin(q) += self.lin(M q)
-            cv2.warpAffine(self.lin, M, (self.W, self.H), dst=self.acc,
-                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-            cv2.add(self.lin, self.acc, dst=self.lin)
-        return self.lin, k
+        if shutter > 0:
+            self._blur(sl, frame, shutter, R, t)
+        return self.lin
 
-    def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray):
-        """The blur's sub-poses: (maps, k, R0, t0): the affine maps T_(2^i) (pixel of sub-pose
-        2^i -> pixel of sub-pose 0, i < log2 k), k and the pose of the first sub-pose."""
+    def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray) -> None:
+        """Average of the frame warped to sub-poses over the exposure (board-plane homographies)."""
         s = self.scene.settings
         K = self.scene.K
         Kinv = np.linalg.inv(K)
-        t_mid = frame / s.fps
-        # blur extent at the outer corners of the black ring (what processing looks at), in px
         to_board = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
+        t_mid = frame / s.fps
         Ms = []
         for tj in (t_mid - shutter / 2, t_mid + shutter / 2):
             Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
             Ms.append(K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv)
+        # blur extent at the outer corners of the black ring (what processing looks at), in px
         b = self.scene.rig.board.black_outer_mm
         X = np.array([[-b, -b, 1], [b, -b, 1], [b, b, 1], [-b, b, 1.0]]).T
         M0 = K @ np.column_stack([R[:, 0], R[:, 1], t])
@@ -559,41 +389,32 @@ class SliceRenderer:
         p1 = Ms[1] @ q
         blur_px = float(np.max(np.hypot(*(p0[:2] / p0[2] - p1[:2] / p1[2]))))
         self.last_blur_px = blur_px
+        k = int(min(12, math.ceil(blur_px / 2.0) + 1))  # sub-poses at most 2 px apart at the black ring
+        self.last_subframes = k
         if blur_px < 0.2:
-            return [], 1, R, t
-        k = 1
-        while k < 16 and blur_px / k > 2.0:  # sub-poses at most 2 px apart at the black ring
-            k *= 2
-        k = max(k, 2)
-        times = t_mid + shutter * ((np.arange(k) + 0.5) / k - 0.5)
-        R0, t0, _ = camera_pose(self.scene, sl, float(times[0]), frame)
-        P0 = K @ np.column_stack([R0[:, 0], R0[:, 1], t0])
+            return
+        acc = self.acc
+        acc[...] = 0
         gx, gy = np.meshgrid(np.linspace(0, self.W - 1, 5), np.linspace(0, self.H - 1, 5))
         grid = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
-        maps = []
-        step = 1
-        while step < k:
-            Rj, tvj, _ = camera_pose(self.scene, sl, float(times[step]), frame)
-            T = P0 @ np.linalg.inv(K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]))  # sub-pose step -> 0
-            q = T @ grid
-            maps.append(np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T)
-            step *= 2
-        return maps, k, R0, t0
+        for j in range(k):
+            tj = t_mid + shutter * ((j + 0.5) / k - 0.5)
+            Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
+            M = K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv
+            # the sub-pose motion is a fraction of a degree: its homography is affine to < 0.01 px
+            # over the frame, and an affine warp is twice as fast
+            q = M @ grid
+            A = np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T
+            cv2.accumulate(cv2.warpAffine(self.lin, A, (self.W, self.H), flags=cv2.INTER_LINEAR,
+                                          borderMode=cv2.BORDER_REPLICATE), acc)
+        np.multiply(acc, 1.0 / k, out=self.lin)
 
     def render(self, sl: SliceTruth, frame: int, tex: NDArray, *, exposure: float, shutter: float,
-               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), noise_key: int | None = None,
-               C_L=None) -> tuple[NDArray[np.uint8], float]:
-        """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter).
-
-        The sensor noise is drawn fresh from a counter-based generator keyed by ``noise_key`` (or,
-        if None, by ``noise_offset``): the same key gives the same noise, distinct keys independent
-        noise. Exposure, noise and the tone curve are one pass (finish_frame)."""
+               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), C_L=None) -> tuple[NDArray[np.uint8], float]:
+        """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter)."""
         s = self.scene.settings
-        lin, k = self._render_blurred(sl, frame, tex, shutter=shutter, C_L=C_L)
-        if noise_key is None:
-            noise_key = (int(noise_offset[0]) * 1_000_003 + int(noise_offset[1])) & (2**62 - 1)
-        key = (self.noise_seed ^ int(noise_key)) & (2**63 - 1)
-        meter = finish_frame(lin, float(exposure) / k, key,
-                                  float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
-                                  self.lut, self.out_u8, 4)
+        lin = self.render_lin(sl, frame, tex, shutter=shutter, C_L=C_L)
+        meter = finish_frame(lin, float(exposure), self.bank, int(noise_offset[0]), int(noise_offset[1]),
+                             float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
+                             self.lut, self.out_u8, 4)
         return self.out_u8, float(meter)
