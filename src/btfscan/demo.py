@@ -3,7 +3,7 @@
 1. the sparse-reference path of the paper (its Fig. 6, middle column): a
    reference material's dense BTF, its 240 slice samples, the 81×81
    reconstruction, and PSNR/SSIM against the reference;
-2. where the virtual gantry and processing are installed, the full path:
+2. the full path:
    simulated videos → processed slice set → reconstruction → evaluation.
 
 Run ``python -m btfscan.demo --help`` for options.
@@ -12,7 +12,6 @@ Run ``python -m btfscan.demo --help`` for options.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
@@ -54,10 +53,7 @@ def run_sparse_path(out: Path, material: str, size: int, method: str) -> dict:
     return result
 
 
-def run_capture_path(out: Path, material: str, seconds: float, method: str) -> dict | None:
-    if importlib.util.find_spec("btfscan.simulate._gantry") is None or importlib.util.find_spec("btfscan.process") is None:
-        print("\n(the virtual gantry or the processing stage is not installed in this version; skipping the capture path)")
-        return None
+def run_capture_path(out: Path, material: str, seconds: float) -> dict:
     from btfscan.cli import main as cli
 
     capture, slices = out / f"{material}-capture", out / f"{material}-captured-slices.zarr"
@@ -91,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     run_sparse_path(args.out, args.material, args.size, args.method)
     if not args.skip_capture:
-        run_capture_path(args.out, args.material, args.seconds_per_slice, args.method)
+        run_capture_path(args.out, args.material, args.seconds_per_slice)
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs in {args.out}/")
     return 0
 

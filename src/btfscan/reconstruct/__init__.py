@@ -25,13 +25,7 @@ from btfscan.reconstruct._linear import PASS_RULES, build_geometry, elevation_pa
 from btfscan.reconstruct._run import reconstruct
 from btfscan.reconstruct._design import design_study
 
-import importlib as _importlib
-
-try:  # the "model" method (issue 5) registers itself when its module exists
-    _importlib.import_module("btfscan.reconstruct._model")
-except ModuleNotFoundError as _exc:  # pragma: no cover - depends on the tree
-    if _exc.name != "btfscan.reconstruct._model":
-        raise
+from btfscan.reconstruct import _model  # noqa: F401  (registers "model")
 
 __all__ = [
     "EXTRAPOLATIONS",

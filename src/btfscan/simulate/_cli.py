@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG
+from btfscan.simulate._gantry_cli import register as register_gantry
 
 
 def _sparse(args: argparse.Namespace) -> int:
@@ -45,10 +45,4 @@ def register(subparsers) -> None:
     p.add_argument("--dtype", choices=("float16", "float32"), default="float32", help="stored image type")
     p.add_argument("--quiet", action="store_true", help="no progress bar or output path")
     p.set_defaults(func=_sparse)
-    try:
-        gantry = importlib.import_module("btfscan.simulate._gantry_cli")
-    except ModuleNotFoundError as exc:
-        if exc.name != "btfscan.simulate._gantry_cli":
-            raise
-    else:
-        gantry.register(subparsers)
+    register_gantry(subparsers)
