@@ -140,7 +140,7 @@ def test_rendered_corners_match_projected_truth():
 
 
 def test_clean_frame_matches_material_at_truth_directions():
-    scene, r, mat = _renderer(shutter_s=0.0, shade_every=1, jitter_rot_deg=0.02)
+    scene, r, mat = _renderer(shutter_s=0.0, shade_step_deg=0.0, jitter_rot_deg=0.02)
     for sl, frame in ((scene.slices[1], 40), (scene.slices[5], 500), (scene.slices[7], 810)):
         truth = render_slice(scene, sl, r, None, frames=range(frame, frame + 1))
         tex = r.sample_texture(*r.pose(sl, frame)[2:])
@@ -288,3 +288,30 @@ def test_cli_refuses_bad_arguments(tmp_path):
                           str(tmp_path / "c"), "--quiet"], capture_output=True, text=True)
     assert res.returncode == 2 and "no-such-material" in res.stderr
     assert not (tmp_path / "c").exists() and not (tmp_path / "c.partial").exists()
+
+
+def test_yuv_planes_match_ffmpeg_conversion():
+    """The JFIF YCbCr 4:2:0 planes handed to the encoder equal FFmpeg's own rgb24 -> yuvj420p
+    conversion (luma to rounding; chroma on a smooth image, where its filter does not matter)."""
+    from btfscan.simulate._gantry_render import rgb_to_yuvj420
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (72, 128, 3), dtype=np.uint8), (0, 0), 4)
+    buf = np.empty((108, 128), np.uint8)
+    flat = buf.reshape(-1)
+    rgb_to_yuvj420(img, flat[:9216].reshape(72, 128), flat[9216:11520].reshape(36, 64), flat[11520:].reshape(36, 64))
+    ref = av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuvj420p").to_ndarray()
+    d = np.abs(ref.astype(int) - buf)
+    assert d[:72].max() <= 1 and d[72:].max() <= 1
+    with pytest.raises(Exception):
+        rgb_to_yuvj420(img[:, :, :2].copy(), flat[:9216].reshape(72, 128), flat[9216:11520].reshape(36, 64),
+                       flat[11520:].reshape(36, 64))
+
+
+def test_key_frames_follow_the_shading_step():
+    """Key frames are at most ``shade_step_deg`` of arm rotation apart (0: every frame)."""
+    assert GantrySettings(seconds_per_slice=30).shade_every == 15
+    assert GantrySettings(seconds_per_slice=30, shade_step_deg=4).shade_every == 10
+    assert GantrySettings(seconds_per_slice=6, shade_step_deg=4).shade_every == 2
+    assert GantrySettings(seconds_per_slice=4, shade_step_deg=4).shade_every == 1
+    assert GantrySettings(shade_step_deg=0).shade_every == 1

@@ -19,6 +19,7 @@ from typing import Any
 
 import av
 import cv2
+import numba
 import numpy as np
 import tomli_w
 from tqdm import tqdm
@@ -154,41 +155,51 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
     container = stream = None
     if video is not None:
         container, stream = _video_stream(video, s)
-    key_cache: dict[int, np.ndarray] = {}
+    key_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    shutter = s.shutter_s
 
-    def key_texture(k: int) -> np.ndarray:
+    def key_layers(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sample radiance (motion-blurred) and board shading at key frame k."""
         if k not in key_cache:
             tk = k / s.fps
             _, _, C = camera_pose(scene, sl, tk, k)
-            key_cache[k] = renderer.sample_texture(C, light_position(scene, sl, tk))
+            L = light_position(scene, sl, tk)
+            tex_k = renderer.sample_texture(C, L)
+            if shutter > 0:
+                tex_k = renderer.blur_sample(sl, tex_k, shutter)
+            key_cache[k] = (tex_k, renderer.board_shading(C, L))
             for old in [j for j in key_cache if j < k - every]:
                 del key_cache[old]
         return key_cache[k]
 
-    tex = None
     try:
         exposure = s.fixed_exposure
         first = frames[0] if len(frames) else 0
         if s.auto_exposure:  # the camera has settled before the motor starts
-            t0 = key_texture((first // every) * every)
+            t0, g0 = key_layers((first // every) * every)
             exposure = 1.0
             for _ in range(4):
-                _, m = renderer.render(sl, first, t0, exposure=exposure, shutter=s.shutter_s, noise=False)
+                _, m = renderer.render(sl, first, t0, exposure=exposure, shutter=shutter, noise=False, shading=g0,
+                                       tex_blurred=True)
                 exposure *= target / max(m, 1e-6)
         for f in frames:
+            # the material and the board's shading are rendered exactly every `every` frames and
+            # blended linearly in between (they change slowly with the arm's angle)
             ka = (f // every) * every
             kb = min(ka + every, n - 1)
-            Ta = key_texture(ka)
+            Ta, Ga = key_layers(ka)
             if kb == ka or f == ka:
-                tex = Ta
+                tex, shade = Ta, Ga
             else:
-                Tb = key_texture(kb)
-                a = (f - ka) / (kb - ka)
-                tex = Ta + np.float32(a) * (Tb - Ta)
+                Tb, Gb = key_layers(kb)
+                a = np.float32((f - ka) / (kb - ka))
+                tex, shade = Ta + a * (Tb - Ta), Ga + a * (Gb - Ga)
             off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
-            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=s.shutter_s, noise_offset=off)
+            img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=shutter, noise_offset=off,
+                                         shading=shade, tex_blurred=True)
             if stream is not None:
-                vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+                # JFIF YCbCr 4:2:0 computed here is what the encoder would convert rgb24 to
+                vf = av.VideoFrame.from_ndarray(renderer.yuvj420(), format="yuvj420p")
                 for pkt in stream.encode(vf):
                     container.mux(pkt)
             t = f / s.fps
@@ -227,7 +238,9 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
 
 def _init_worker(settings: GantrySettings, rig: Rig, material: str, root: Path, counter) -> None:
     """Per-process state of a (spawned) render worker, rebuilt from the settings and the seed."""
+    # one thread per worker: the workers already fill the cores
     cv2.setNumThreads(1)
+    numba.set_num_threads(1)
     scene = build_scene(settings, rig)
     W, H = settings.resolution
     px_per_mm = settings.focal_px / settings.camera_distance_mm

@@ -26,8 +26,10 @@ def _simulate(args: argparse.Namespace) -> int:
               workers=args.workers)
     if args.truth_size is not None:
         kw["truth_size"] = args.truth_size
-    if args.shade_every is not None:
-        kw["shade_every"] = args.shade_every
+    if args.shade_step is not None:
+        if args.shade_step < 0:
+            raise BtfscanError(f"--shade-step must be >= 0 degrees, got {args.shade_step}")
+        kw["shade_step_deg"] = args.shade_step
     path = simulate(args.material, args.out, settings=GantrySettings(**kw), progress=not args.quiet)
     if not args.quiet:
         print(path)
@@ -51,8 +53,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-truth", action="store_true", help="do not write truth/")
     p.add_argument("--truth-size", type=int, default=None,
                    help="texels of the reference BTF over the crop (default 300; 0: none; small for tests)")
-    p.add_argument("--shade-every", type=int, default=None,
-                   help="shade the material exactly every N-th frame, blend between (default 6)")
+    p.add_argument("--shade-step", type=float, default=None, metavar="DEG",
+                   help="shade the material exactly at key frames at most DEG degrees of rotation apart, "
+                   "blend between (default 6; 0: every frame)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or output path")
     p.set_defaults(func=_simulate)

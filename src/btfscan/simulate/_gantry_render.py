@@ -1,12 +1,13 @@
-"""Frame rendering of the virtual gantry (numba kernel + per-frame textures).
+"""Frame rendering of the virtual gantry (numba kernels, OpenCV remaps, per-frame textures).
 
 Per frame, the material is shaded in the sample plane (``Material.shade_frame`` with per-texel
 light and view vectors of the point light and the camera at finite distance, border shadow and
-LED falloff), the board's shading (white/chart Lambertian, black material from the UTIA table)
-is computed on a coarse grid, and one fused kernel maps every pixel (distorted -> normalised
-camera coordinates -> board plane / sample plane by homographies, with the border occluding the
-sample and antialiased border edges), averages sub-poses over the shutter time (motion blur),
-applies the camera colour matrix, exposure, sensor noise and the tone curve to 8 bits.
+LED falloff) and the board's shading (white/chart Lambertian, black material from the UTIA table)
+on a coarse grid. Every pixel (distorted -> normalised camera coordinates -> board plane / sample
+plane by homographies) samples the board texture, the opening's coverage (the border occludes the
+sample; its edges are antialiased by 3x3 supersampled coverage) and the sample; one pass composes
+them, applies the camera colour matrix, exposure, sensor noise and the tone curve to 8 bits.
+Motion blur is a rotational blur of the textures about the rotation axis over the exposure.
 """
 
 from __future__ import annotations
@@ -62,129 +63,98 @@ def response_lut(response: str) -> NDArray[np.uint8]:
 
 
 # --------------------------------------------------------------------------------------------
-# the fused pixel kernel
+# pixel kernels
 # --------------------------------------------------------------------------------------------
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _taps(T, u, v):
-    """Clamped bilinear taps of T (h, w, c) at continuous index (u: column, v: row)."""
-    h, w = T.shape[0], T.shape[1]
-    u = min(max(u, 0.0), w - 1.001)
-    v = min(max(v, 0.0), h - 1.001)
-    i0 = int(u)
-    j0 = int(v)
-    return i0, j0, u - i0, v - j0
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _lerp3(T, u, v):
-    i0, j0, fu, fv = _taps(T, u, v)
-    w00 = (1 - fu) * (1 - fv)
-    w01 = fu * (1 - fv)
-    w10 = (1 - fu) * fv
-    w11 = fu * fv
-    r = w00 * T[j0, i0, 0] + w01 * T[j0, i0 + 1, 0] + w10 * T[j0 + 1, i0, 0] + w11 * T[j0 + 1, i0 + 1, 0]
-    g = w00 * T[j0, i0, 1] + w01 * T[j0, i0 + 1, 1] + w10 * T[j0 + 1, i0, 1] + w11 * T[j0 + 1, i0 + 1, 1]
-    b = w00 * T[j0, i0, 2] + w01 * T[j0, i0 + 1, 2] + w10 * T[j0 + 1, i0, 2] + w11 * T[j0 + 1, i0 + 1, 2]
-    return r, g, b
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _lerp4(T, u, v):
-    i0, j0, fu, fv = _taps(T, u, v)
-    w00 = (1 - fu) * (1 - fv)
-    w01 = fu * (1 - fv)
-    w10 = (1 - fu) * fv
-    w11 = fu * fv
-    a = w00 * T[j0, i0, 0] + w01 * T[j0, i0 + 1, 0] + w10 * T[j0 + 1, i0, 0] + w11 * T[j0 + 1, i0 + 1, 0]
-    b = w00 * T[j0, i0, 1] + w01 * T[j0, i0 + 1, 1] + w10 * T[j0 + 1, i0, 1] + w11 * T[j0 + 1, i0 + 1, 1]
-    c = w00 * T[j0, i0, 2] + w01 * T[j0, i0 + 1, 2] + w10 * T[j0 + 1, i0, 2] + w11 * T[j0 + 1, i0 + 1, 2]
-    d = w00 * T[j0, i0, 3] + w01 * T[j0, i0 + 1, 3] + w10 * T[j0 + 1, i0, 3] + w11 * T[j0 + 1, i0 + 1, 3]
-    return a, b, c, d
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _board_value(bx, by, alb, b_half, b_p, base_alb, S4, g_half, g_p):
-    """Radiance of the board at (bx, by): albedo x Lambert shading + black fraction x black shading."""
-    sl, s1, s2, s3 = _lerp4(S4, (bx + g_half) / g_p, (g_half - by) / g_p)
-    if abs(bx) < b_half and abs(by) < b_half:
-        ar, ag, ab, bf = _lerp4(alb, (bx + b_half) / b_p - 0.5, (b_half - by) / b_p - 0.5)
-        return ar * sl + bf * s1, ag * sl + bf * s2, ab * sl + bf * s3
-    return base_alb[0] * sl, base_alb[1] * sl, base_alb[2] * sl
-
-
-@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _hom(Hm, xn, yn):
-    iw = 1.0 / (Hm[2, 0] * xn + Hm[2, 1] * yn + Hm[2, 2])
-    return (Hm[0, 0] * xn + Hm[0, 1] * yn + Hm[0, 2]) * iw, (Hm[1, 0] * xn + Hm[1, 1] * yn + Hm[1, 2]) * iw
+# Per frame: every pixel's ray (normalised undistorted coordinates) is mapped to the board plane
+# and, near the opening, to the sample plane by homographies (``plane_map``); OpenCV's SIMD remap
+# samples the board texture (albedo, black fraction), the opening's coverage and the sample's
+# radiance there; the smooth board shading is evaluated on a coarse pixel grid and upsampled;
+# one pass composes the layers and applies the camera colour matrix (``compose_linear``), another
+# exposure, sensor noise and the tone curve (``finish_frame``). Motion blur is done in the textures, not in the image (see
+# :func:`rotational_blur`).
+BLOCK = 8  # pixels per coarse shading-grid cell
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
-def render_linear(XN, YN, Hb, Hs, half_open, alb, b_half, b_p, base_alb, S4, g_half, g_p,
-                  TEX, s_half, s_p, colour, out):
-    """Linear camera RGB (H, W, 3) float32 of one pose (no blur, exposure, noise or coding).
+def plane_map(XN, YN, Hm, half, inv_pitch, y0, y1, x0, x1, out):
+    """Texture index (column, row) of each pixel's ray on a plane: ``out[y - y0, x - x0]``.
 
-    Each pixel's ray (normalised undistorted coordinates XN, YN) meets the board plane through the
-    homography Hb and the sample plane through Hs; inside the border's opening the camera sees the
-    sample (texture TEX in the material frame), elsewhere the board. The opening's edge is
-    antialiased by the pixel's coverage (signed distance over the pixel footprint)."""
-    H, W = XN.shape
-    band = EDGE_BAND_MM
-    TS = 32  # tiles keep the texture fetches of neighbouring pixels in cache
-    for ty in range(0, H, TS):
-        for tx in range(0, W, TS):
-            for y in range(ty, min(ty + TS, H)):
-                for x in range(tx, min(tx + TS, W)):
-                    xn = XN[y, x]
-                    yn = YN[y, x]
-                    bx, by = _hom(Hb, xn, yn)
-                    d = half_open - max(abs(bx), abs(by))
-                    if d > -band:
-                        sx, sy = _hom(Hs, xn, yn)
-                        r, g, b = _lerp3(TEX, (sx + s_half) / s_p - 0.5, (s_half - sy) / s_p - 0.5)
-                        if d < band:
-                            x2 = x + 1 if x + 1 < W else x - 1
-                            y2 = y + 1 if y + 1 < H else y - 1
-                            ax, ay = _hom(Hb, XN[y, x2], YN[y, x2])
-                            cx_, cy_ = _hom(Hb, XN[y2, x], YN[y2, x])
-                            if abs(bx) >= abs(by):
-                                fp = abs(ax - bx) + abs(cx_ - bx)
-                            else:
-                                fp = abs(ay - by) + abs(cy_ - by)
-                            al = min(max(0.5 + d / max(fp, 1e-9), 0.0), 1.0)
-                            r2, g2, b2 = _board_value(bx, by, alb, b_half, b_p, base_alb, S4, g_half, g_p)
-                            r = al * r + (1 - al) * r2
-                            g = al * g + (1 - al) * g2
-                            b = al * b + (1 - al) * b2
-                    else:
-                        r, g, b = _board_value(bx, by, alb, b_half, b_p, base_alb, S4, g_half, g_p)
-                    out[y, x, 0] = colour[0, 0] * r + colour[0, 1] * g + colour[0, 2] * b
-                    out[y, x, 1] = colour[1, 0] * r + colour[1, 1] * g + colour[1, 2] * b
-                    out[y, x, 2] = colour[2, 0] * r + colour[2, 1] * g + colour[2, 2] * b
+    ``Hm`` maps normalised camera coordinates to plane mm (x right, y up); the texture's texel
+    (i, j) is centred at (-half + (i + 0.5)·pitch, half - (j + 0.5)·pitch)."""
+    # float32 throughout (8 lanes): plane points to ~1e-5 mm, texture indices to ~1e-4 texel
+    f = np.float32
+    h00, h01, h02 = f(Hm[0, 0]), f(Hm[0, 1]), f(Hm[0, 2])
+    h10, h11, h12 = f(Hm[1, 0]), f(Hm[1, 1]), f(Hm[1, 2])
+    h20, h21, h22 = f(Hm[2, 0]), f(Hm[2, 1]), f(Hm[2, 2])
+    hf, ip, one, c5 = f(half), f(inv_pitch), f(1.0), f(0.5)
+    for y in range(y0, y1):
+        for x in range(x0, x1):
+            xn = XN[y, x]
+            yn = YN[y, x]
+            iw = one / (h20 * xn + h21 * yn + h22)
+            out[y - y0, x - x0, 0] = ((h00 * xn + h01 * yn + h02) * iw + hf) * ip - c5
+            out[y - y0, x - x0, 1] = (hf - (h10 * xn + h11 * yn + h12) * iw) * ip - c5
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def compose_linear(A, G, S, M, y0, y1, x0, x1, colour, out):
+    """Camera-linear RGB (H, W, 3) of the layers: board albedo × Lambert shading + black fraction ×
+    black radiance, and where the opening's coverage M is > 0 (pixel box y0:y1, x0:x1) the sample."""
+    H, W = out.shape[0], out.shape[1]
+    c00, c01, c02 = colour[0, 0], colour[0, 1], colour[0, 2]
+    c10, c11, c12 = colour[1, 0], colour[1, 1], colour[1, 2]
+    c20, c21, c22 = colour[2, 0], colour[2, 1], colour[2, 2]
+    for y in range(H):
+        for x in range(W):  # the board (branch-free: vectorised)
+            sl = G[y, x, 0]
+            bf = A[y, x, 3]
+            r = A[y, x, 0] * sl + bf * G[y, x, 1]
+            g = A[y, x, 1] * sl + bf * G[y, x, 2]
+            b = A[y, x, 2] * sl + bf * G[y, x, 3]
+            out[y, x, 0] = c00 * r + c01 * g + c02 * b
+            out[y, x, 1] = c10 * r + c11 * g + c12 * b
+            out[y, x, 2] = c20 * r + c21 * g + c22 * b
+    for y in range(y0, y1):  # the sample where the opening's coverage is > 0
+        for x in range(x0, x1):
+            al = min(M[y - y0, x - x0], 1.0)
+            if al > 0.0:
+                r = S[y - y0, x - x0, 0]
+                g = S[y - y0, x - x0, 1]
+                b = S[y - y0, x - x0, 2]
+                out[y, x, 0] = al * (c00 * r + c01 * g + c02 * b) + (1 - al) * out[y, x, 0]
+                out[y, x, 1] = al * (c10 * r + c11 * g + c12 * b) + (1 - al) * out[y, x, 1]
+                out[y, x, 2] = al * (c20 * r + c21 * g + c22 * b) + (1 - al) * out[y, x, 2]
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
 def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
     """Exposure, sensor noise, clipping and the tone curve to 8 bits; returns the camera's meter
-    reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame."""
+    reading: centre-weighted mean luminance of the exposed (clipped, noise-free) frame on every
+    ``meter_step``-th pixel."""
     H, W = lin.shape[0], lin.shape[1]
     msum = 0.0
     mw = 0.0
     cx = 0.5 * W
     cy = 0.5 * H
     sig2 = 2.0 * (0.3 * W) ** 2
-    r2 = read * read
-    scale = LUT_SIZE - 1
+    f = np.float32
+    ex, sh, r2, zero, one = f(exposure), f(shot), f(read * read), f(0.0), f(1.0)
+    scale = f(LUT_SIZE - 1)
+    half = f(0.5)
+    idx = np.empty(W * 3, np.int32)
     for y in range(H):
-        meter_row = meter_step > 0 and y % meter_step == 0
-        for x in range(W):
-            for ch in range(3):
-                e = lin[y, x, ch] * exposure
-                if e < 0.0:
-                    e = 0.0
-                e2 = e + math.sqrt(shot * e + r2) * bank[y + oy, x + ox, ch]
-                e2 = min(max(e2, 0.0), 1.0)
-                out[y, x, ch] = lut[int(e2 * scale + 0.5)]
-            if meter_row and x % meter_step == 0:
+        row = lin[y].reshape(W * 3)
+        nrow = bank[y + oy].reshape(bank.shape[1] * 3)
+        o3 = 3 * ox
+        orow = out[y].reshape(W * 3)
+        for i in range(W * 3):  # branch-free: vectorised
+            e = max(row[i] * ex, zero)
+            e2 = min(max(e + math.sqrt(sh * e + r2) * nrow[o3 + i], zero), one)
+            idx[i] = np.int32(e2 * scale + half)
+        for i in range(W * 3):
+            orow[i] = lut[idx[i]]
+        if meter_step > 0 and y % meter_step == 0:
+            for x in range(0, W, meter_step):
                 wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
                 lum = (0.2126 * min(lin[y, x, 0] * exposure, 1.0) + 0.7152 * min(lin[y, x, 1] * exposure, 1.0)
                        + 0.0722 * min(lin[y, x, 2] * exposure, 1.0))
@@ -193,18 +163,115 @@ def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
     return msum / mw if mw > 0 else 0.0
 
 
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def rgb_to_yuvj420(rgb, Y, U, V):
+    """JFIF (full-range BT.601) YCbCr 4:2:0 planes of an 8-bit RGB image (even size); chroma from
+    the mean of each 2×2 block (centred siting, as JPEG decoders assume)."""
+    H, W = rgb.shape[0], rgb.shape[1]
+    f = np.float32
+    kr, kg, kb, half = f(0.299), f(0.587), f(0.114), f(0.5)
+    for y in range(H):  # luma: a vectorised loop per row
+        row = rgb[y].reshape(W * 3)
+        for x in range(W):
+            Y[y, x] = np.uint8(kr * f(row[3 * x]) + kg * f(row[3 * x + 1]) + kb * f(row[3 * x + 2]) + half)
+    q = f(0.25)
+    for j in range(H // 2):
+        r0 = rgb[2 * j].reshape(W * 3)
+        r1 = rgb[2 * j + 1].reshape(W * 3)
+        for i in range(W // 2):
+            o = 6 * i
+            sr = q * (f(r0[o]) + f(r0[o + 3]) + f(r1[o]) + f(r1[o + 3]))
+            sg = q * (f(r0[o + 1]) + f(r0[o + 4]) + f(r1[o + 1]) + f(r1[o + 4]))
+            sb = q * (f(r0[o + 2]) + f(r0[o + 5]) + f(r1[o + 2]) + f(r1[o + 5]))
+            U[j, i] = np.uint8(min(max(f(128.5) - f(0.168736) * sr - f(0.331264) * sg + half * sb, f(0.0)), f(255.0)))
+            V[j, i] = np.uint8(min(max(f(128.5) + half * sr - f(0.418688) * sg - f(0.081312) * sb, f(0.0)), f(255.0)))
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _acos(x):
+    """arccos to |error| < 3e-8 rad (Abramowitz & Stegun 4.4.46), without a libm call."""
+    a = abs(x)
+    p = (((((((-0.0012624911 * a + 0.0066700901) * a - 0.0170881256) * a + 0.0308918810) * a
+             - 0.0501743046) * a + 0.0889789874) * a - 0.2145988016) * a + 1.5707963050)
+    r = math.sqrt(1.0 - a) * p
+    return r if x >= 0 else math.pi - r
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def sample_geometry(P, R, C, L, half_beam_deg, half_sample, inv_pitch, WI, WO, F):
+    """Per texel at board-frame points P (n, n, 3): unit light and view vectors in the sample frame
+    (rows of R: board -> sample axes are its columns), and F = LED irradiance (1 at the origin,
+    inverse square and the beam profile of :func:`irradiance`) × the border's shadow (coverage of
+    the light's ray by the opening at the board plane z = 0)."""
+    n0, n1 = P.shape[0], P.shape[1]
+    lx, ly, lz = L[0], L[1], L[2]
+    ll = lx * lx + ly * ly + lz * lz
+    il = 1.0 / math.sqrt(ll)
+    ax, ay, az = -lx * il, -ly * il, -lz * il
+    k = -math.log(2.0) / (half_beam_deg * half_beam_deg)
+    for i in range(n0):
+        for j in range(n1):
+            px, py, pz = P[i, j, 0], P[i, j, 1], P[i, j, 2]
+            dx, dy, dz = lx - px, ly - py, lz - pz
+            r2 = dx * dx + dy * dy + dz * dz
+            ir = 1.0 / math.sqrt(r2)
+            wx, wy, wz = dx * ir, dy * ir, dz * ir
+            vx, vy, vz = C[0] - px, C[1] - py, C[2] - pz
+            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            vx *= iv
+            vy *= iv
+            vz *= iv
+            for c in range(3):
+                WI[i, j, c] = wx * R[0, c] + wy * R[1, c] + wz * R[2, c]
+                WO[i, j, c] = vx * R[0, c] + vy * R[1, c] + vz * R[2, c]
+            psi = math.degrees(_acos(min(max(-(wx * ax + wy * ay + wz * az), -1.0), 1.0)))
+            E = ll * math.exp(k * psi * psi) / r2
+            t0 = -pz / (lz - pz)
+            m = max(abs(px + t0 * (lx - px)), abs(py + t0 * (ly - py)))
+            F[i, j] = E * min(max(0.5 + (half_sample - m) * inv_pitch, 0.0), 1.0)
+
+
+def rotational_blur(T: NDArray[np.float32], span_deg: float, *, max_step_texels: float = 1.0) -> NDArray[np.float32]:
+    """Mean of ``T`` rotated about its centre over angles spread evenly in ±span/2 (a box in time).
+
+    The arm turns about the board's vertical axis during the exposure; for the (planar) board and
+    sample that is the same as the scene turning under a still camera, so the motion-blurred
+    frame is the mid-exposure frame of rotationally blurred textures (the LED's own motion during
+    the exposure is neglected, as is the sample's tilt of < 1°). Sub-rotations are at most
+    ``max_step_texels`` apart at the texture's corners (texels are about one camera pixel)."""
+    h, w = T.shape[:2]
+    radius = 0.5 * math.hypot(w, h)
+    k = int(min(512, math.ceil(math.radians(abs(span_deg)) * radius / max_step_texels) + 1))
+    if k <= 1 or span_deg == 0:
+        return T
+    centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+    acc = np.zeros(T.shape, np.float32)
+    for j in range(k):
+        M = cv2.getRotationMatrix2D(centre, span_deg * ((j + 0.5) / k - 0.5), 1.0)
+        cv2.accumulate(cv2.warpAffine(T, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), acc)
+    acc *= np.float32(1.0 / k)
+    return acc
+
+
 # --------------------------------------------------------------------------------------------
 # static and per-frame textures
 # --------------------------------------------------------------------------------------------
 def undistorted_grid(K: NDArray, dist: NDArray, width: int, height: int) -> tuple[NDArray, NDArray]:
-    """Normalised undistorted camera coordinates of every pixel centre: XN, YN (H, W) float64."""
+    """Normalised undistorted camera coordinates of every pixel centre: XN, YN (H, W) float32."""
     xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pts = np.stack([xs.ravel(), ys.ravel()], -1).reshape(-1, 1, 2)
-    und = cv2.undistortPoints(pts, K, dist).reshape(height, width, 2)
+    x, y = undistort_pixels(K, dist, xs, ys)
+    return np.ascontiguousarray(x, np.float32), np.ascontiguousarray(y, np.float32)
+
+
+def undistort_pixels(K: NDArray, dist: NDArray, xs: NDArray, ys: NDArray) -> tuple[NDArray, NDArray]:
+    """Normalised undistorted coordinates (float64) of pixel positions ``xs``, ``ys`` (any shape)."""
+    shape = np.shape(xs)
+    pts = np.stack([np.ravel(xs), np.ravel(ys)], -1).astype(np.float64).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, K, dist).reshape(*shape, 2)
     x, y = und[..., 0].copy(), und[..., 1].copy()
     # refine to the exact inverse of the OpenCV model (fixed-point steps on the pixel residual)
-    xd = (xs - K[0, 2]) / K[0, 0]
-    yd = (ys - K[1, 2]) / K[1, 1]
+    xd = (np.asarray(xs) - K[0, 2]) / K[0, 0]
+    yd = (np.asarray(ys) - K[1, 2]) / K[1, 1]
     for _ in range(20):
         fx, fy = distort_normalised(x, y, dist)
         rx, ry = fx - xd, fy - yd
@@ -212,7 +279,7 @@ def undistorted_grid(K: NDArray, dist: NDArray, width: int, height: int) -> tupl
         y -= ry
         if max(np.abs(rx).max(), np.abs(ry).max()) * K[0, 0] < 1e-7:
             break
-    return np.ascontiguousarray(x), np.ascontiguousarray(y)
+    return x, y
 
 
 def distort_normalised(x: NDArray, y: NDArray, dist: NDArray) -> tuple[NDArray, NDArray]:
@@ -224,11 +291,12 @@ def distort_normalised(x: NDArray, y: NDArray, dist: NDArray) -> tuple[NDArray, 
             y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
 
 
-def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, float]:
-    """Static board texture (h, w, 4): albedo RGB and black-material fraction; its half-size (mm).
+def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, NDArray, float]:
+    """Static board textures: (h, w, 4) albedo RGB and black-material fraction, (h, w) coverage
+    of the border's opening (where the sample is seen), and their half-size (mm).
 
-    Area-averaged over 3x3 sub-samples per texel; the opening is white (the border's colour), so
-    that antialiased border edges blend sample and white."""
+    Area-averaged over 3x3 sub-samples per texel; the opening is white (the border's colour) in
+    the albedo, so that antialiased border edges blend sample and white."""
     rig, s = scene.rig, scene.settings
     b = rig.board
     half = b.black_outer_mm + 2.0
@@ -237,6 +305,7 @@ def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, float]:
     ss = 3
     alb = np.zeros((n, n, 3), np.float32)
     blk = np.zeros((n, n, 1), np.float32)
+    opening = np.zeros((n, n), np.float32)
     chart = load_chart()
     centres = chart.patch_centers_mm(rig.chart)
     hp = rig.chart.patch_mm / 2
@@ -246,6 +315,7 @@ def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, float]:
             y = half - (np.arange(n) + (oy + 0.5) / ss) * pitch_mm
             X, Y = np.meshgrid(x, y)
             m = np.maximum(np.abs(X), np.abs(Y))
+            opening += (m < b.sample_size_mm / 2) / np.float32(ss**2)
             white = m <= b.border_outer_mm
             black = (m > b.border_outer_mm) & (m <= b.black_outer_mm)
             base = m > b.black_outer_mm
@@ -262,7 +332,7 @@ def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, float]:
                     black[iy[0]:iy[-1] + 1, ix[0]:ix[-1] + 1] = False
             alb += a / ss**2
             blk[..., 0] += black / ss**2
-    return np.ascontiguousarray(np.concatenate([alb, blk], axis=-1)), half
+    return np.ascontiguousarray(np.concatenate([alb, blk], axis=-1)), opening, half
 
 
 class SliceRenderer:
@@ -279,9 +349,9 @@ class SliceRenderer:
         px_per_mm = s.focal_px / s.camera_distance_mm
         if board is None:
             board = board_textures(scene, min(0.75 / px_per_mm, 0.25))
-        self.alb, self.b_half = board
+        self.alb, self.opening, self.b_half = board
         self.b_p = 2 * self.b_half / self.alb.shape[1]
-        self.base_alb = np.full(3, s.base_albedo)
+        self.border_value = (float(s.base_albedo),) * 3 + (0.0,)
         # sample texture grid (material frame), about one camera pixel per texel
         self.s_p = float(s.render_pitch_mm or max(0.0747, min(1.0 / px_per_mm, 1.0)))
         rig = scene.rig
@@ -293,44 +363,41 @@ class SliceRenderer:
         Xg, Yg = np.meshgrid(self.X, self.Y)
         R = scene.R_tilt
         self.P = scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1]  # (n, n, 3) board frame
-        # coarse board shading grid
+        # coarse board shading grid (board plane) and the coarse pixel grid it is evaluated on
         self.g_half = 110.0
         self.g_p = 4.0
         gx = np.arange(-self.g_half, self.g_half + 1e-9, self.g_p)
         GX, GY = np.meshgrid(gx, gx[::-1])
         self.G = np.stack([GX, GY, np.zeros_like(GX)], -1)
+        nbx, nby = -(-W // BLOCK), -(-H // BLOCK)
+        cxs, cys = np.meshgrid(BLOCK * np.arange(nbx) + (BLOCK - 1) / 2, BLOCK * np.arange(nby) + (BLOCK - 1) / 2)
+        self.coarse_rays = np.stack([*undistort_pixels(scene.K, scene.dist, cxs, cys), np.ones(cxs.shape)], -1)
         self.lut = response_lut(rig.camera.response)
         rng = np.random.default_rng([s.seed, 99])
         self.pad = 64
         self.bank = rng.standard_normal((H + self.pad, W + self.pad, 3), dtype=np.float32)
         self.out_u8 = np.empty((H, W, 3), np.uint8)
+        self.yuv = np.empty((H * 3 // 2, W), np.uint8)
         self.lin = np.empty((H, W, 3), np.float32)
-        self.acc = np.empty((H, W, 3), np.float32)
-        self.last_subframes = 1
+        self._amap = np.empty((H, W, 2), np.float32)
+        self._A = np.empty((H, W, 4), np.float32)
+        self._G = np.empty((nby * BLOCK, nbx * BLOCK, 4), np.float32)
+        self._blurred: dict = {}
 
     # -- per-frame pieces -----------------------------------------------------------------
     def sample_texture(self, C: NDArray, L: NDArray) -> NDArray[np.float32]:
         """Radiance of the sample in its own frame (n, n, 3) for camera centre C and LED L."""
-        scene = self.scene
-        P = self.P
-        R = scene.R_tilt
-        wi = L - P
-        wi /= np.linalg.norm(wi, axis=-1, keepdims=True)
-        wo = C - P
-        wo /= np.linalg.norm(wo, axis=-1, keepdims=True)
-        wi_s = wi @ R
-        wo_s = wo @ R
-        E = irradiance(scene, L, P)
-        # shadow of the border (the board plane z = 0 outside the opening)
-        t0 = -P[..., 2] / (L[2] - P[..., 2])
-        Q = P[..., :2] + t0[..., None] * (L[:2] - P[..., :2])
-        m = np.maximum(np.abs(Q[..., 0]), np.abs(Q[..., 1]))
-        sh = np.clip(0.5 + (scene.rig.board.sample_size_mm / 2 - m) / self.s_p, 0.0, 1.0)
+        n = self.s_n
+        WI, WO = np.empty((n, n, 3)), np.empty((n, n, 3))
+        F = np.empty((n, n))
+        sample_geometry(self.P, self.scene.R_tilt, np.asarray(C, np.float64), np.asarray(L, np.float64),
+                        self.scene.settings.led_beam_deg / 2, self.scene.rig.board.sample_size_mm / 2,
+                        1.0 / self.s_p, WI, WO, F)
         if hasattr(self.material, "shade_frame"):
-            img = self.material.shade_frame(wi_s, wo_s, X=self.X, Y=self.Y)
+            img = self.material.shade_frame(WI, WO, X=self.X, Y=self.Y)
         else:
-            img = self.material.shade(wi_s[None], wo_s[None], size=(self.s_n, self.s_n), pitch_mm=self.s_p)[0]
-        img *= (E * sh).astype(np.float32)[..., None]
+            img = self.material.shade(WI[None], WO[None], size=(n, n), pitch_mm=self.s_p)[0]
+        img *= F.astype(np.float32)[..., None]
         return img
 
     def board_shading(self, C: NDArray, L: NDArray) -> NDArray:
@@ -354,67 +421,106 @@ class SliceRenderer:
         R, t, C = camera_pose(self.scene, sl, t_mid, frame)
         return R, t, C, light_position(self.scene, sl, t_mid)
 
-    def render_lin(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None) -> NDArray:
-        """Linear camera RGB of a frame (float32 (H, W, 3), a reused buffer), motion blur included."""
+    # -- motion blur ----------------------------------------------------------------------
+    def blur_span_deg(self, sl: SliceTruth, shutter: float) -> float:
+        """Angle the arm turns during the exposure."""
+        return float(sl.speed_deg_s) * float(shutter)
+
+    def board_layers(self, sl: SliceTruth, shutter: float) -> tuple[NDArray, NDArray]:
+        """Board albedo and opening coverage, rotationally blurred over the exposure (cached per slice)."""
+        key = (sl.index, float(shutter))
+        if key not in self._blurred:
+            span = self.blur_span_deg(sl, shutter)
+            self._blurred = {key: (rotational_blur(self.alb, span), rotational_blur(self.opening, span))}
+        return self._blurred[key]
+
+    def blur_sample(self, sl: SliceTruth, tex: NDArray, shutter: float) -> NDArray[np.float32]:
+        """The sample's radiance rotationally blurred over the exposure (about the rotation axis)."""
+        return rotational_blur(np.ascontiguousarray(tex, np.float32), self.blur_span_deg(sl, shutter))
+
+    # -- frames -----------------------------------------------------------------------------
+    def _layers(self, sl: SliceTruth, frame: int, tex: NDArray, shutter: float, C_L, shading, tex_blurred):
+        """The remapped layers of a frame: board albedo A, shading G, and in the opening's pixel
+        box (y0, y1, x0, x1) the sample S and the opening coverage M."""
         R, t, C, L = self.pose(sl, frame)
         if C_L is not None:
             C, L = C_L
         Hb, Hs = plane_homographies(self.scene, R, t)
-        S4 = self.board_shading(C, L)
-        render_linear(self.XN, self.YN, Hb, Hs, self.scene.rig.board.sample_size_mm / 2,
-                      self.alb, self.b_half, self.b_p, self.base_alb, S4, self.g_half, self.g_p,
-                      tex, self.s_half, self.s_p, self.scene.colour, self.lin)
-        if shutter > 0:
-            self._blur(sl, frame, shutter, R, t)
+        alb, opening = self.board_layers(sl, shutter)
+        if shutter > 0 and not tex_blurred:
+            tex = self.blur_sample(sl, tex, shutter)
+        H, W = self.H, self.W
+        plane_map(self.XN, self.YN, Hb, self.b_half, 1.0 / self.b_p, 0, H, 0, W, self._amap)
+        A = cv2.remap(alb, self._amap, None, cv2.INTER_LINEAR, dst=self._A, borderMode=cv2.BORDER_CONSTANT,
+                      borderValue=self.border_value)
+        # smooth shading: the board-plane grid sampled at the coarse pixel grid, upsampled
+        S4 = shading if shading is not None else self.board_shading(C, L)
+        q = self.coarse_rays @ Hb.T
+        gmap = np.stack([(q[..., 0] / q[..., 2] + self.g_half) / self.g_p,
+                         (self.g_half - q[..., 1] / q[..., 2]) / self.g_p], -1).astype(np.float32)
+        Gc = cv2.remap(S4, gmap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        G = cv2.resize(Gc, (self._G.shape[1], self._G.shape[0]), dst=self._G, interpolation=cv2.INTER_LINEAR)[:H, :W]
+        # the opening (and its blurred edge) seen in the frame: a pixel box around its projection
+        y0, y1, x0, x1 = self._opening_box(R, t, self.blur_span_deg(sl, shutter))
+        if y1 > y0 and x1 > x0:
+            smap = np.empty((y1 - y0, x1 - x0, 2), np.float32)
+            plane_map(self.XN, self.YN, Hs, self.s_half, 1.0 / self.s_p, y0, y1, x0, x1, smap)
+            S = cv2.remap(np.ascontiguousarray(tex, np.float32), smap, None, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+            M = cv2.remap(opening, self._amap[y0:y1, x0:x1], None, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        else:
+            S = np.zeros((1, 1, 3), np.float32)
+            M = np.zeros((1, 1), np.float32)
+            y0 = y1 = x0 = x1 = 0
+        return A, G, S, M, (y0, y1, x0, x1)
+
+    def _opening_box(self, R: NDArray, t: NDArray, span_deg: float) -> tuple[int, int, int, int]:
+        """Pixel box (y0, y1, x0, x1) holding every pixel whose board point can see the sample."""
+        h = self.scene.rig.board.sample_size_mm / 2
+        # the coverage spreads by the blur's arc at the opening's corners and by a few texels
+        h += math.radians(abs(span_deg)) * h * math.sqrt(2) + 3 * self.b_p
+        u = np.linspace(-h, h, 65)
+        sq = np.concatenate([np.stack([u, np.full_like(u, s_), 0 * u], -1) for s_ in (-h, h)]
+                            + [np.stack([np.full_like(u, s_), u, 0 * u], -1) for s_ in (-h, h)])
+        cam = sq @ R.T + t
+        if np.any(cam[:, 2] <= 1e-6):
+            return 0, self.H, 0, self.W
+        p, _ = cv2.projectPoints(sq, cv2.Rodrigues(R)[0], t, self.scene.K, self.scene.dist)
+        p = p.reshape(-1, 2)
+        x0 = int(np.clip(np.floor(p[:, 0].min()) - 2, 0, self.W))
+        x1 = int(np.clip(np.ceil(p[:, 0].max()) + 3, 0, self.W))
+        y0 = int(np.clip(np.floor(p[:, 1].min()) - 2, 0, self.H))
+        y1 = int(np.clip(np.ceil(p[:, 1].max()) + 3, 0, self.H))
+        return y0, y1, x0, x1
+
+    def render_lin(self, sl: SliceTruth, frame: int, tex: NDArray, *, shutter: float, C_L=None,
+                   shading=None, tex_blurred: bool = False) -> NDArray:
+        """Linear camera RGB of a frame (float32 (H, W, 3), a reused buffer), motion blur included.
+
+        ``tex``: the sample's radiance (:meth:`sample_texture`), blurred here unless
+        ``tex_blurred``; ``shading``: the board shading (:meth:`board_shading`) if precomputed."""
+        A, G, S, M, (y0, y1, x0, x1) = self._layers(sl, frame, tex, shutter, C_L, shading, tex_blurred)
+        compose_linear(A, G, S, M, y0, y1, x0, x1, self.scene.colour, self.lin)
         return self.lin
 
-    def _blur(self, sl: SliceTruth, frame: int, shutter: float, R: NDArray, t: NDArray) -> None:
-        """Average of the frame warped to sub-poses over the exposure (board-plane homographies)."""
-        s = self.scene.settings
-        K = self.scene.K
-        Kinv = np.linalg.inv(K)
-        to_board = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
-        t_mid = frame / s.fps
-        Ms = []
-        for tj in (t_mid - shutter / 2, t_mid + shutter / 2):
-            Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
-            Ms.append(K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv)
-        # blur extent at the outer corners of the black ring (what processing looks at), in px
-        b = self.scene.rig.board.black_outer_mm
-        X = np.array([[-b, -b, 1], [b, -b, 1], [b, b, 1], [-b, b, 1.0]]).T
-        M0 = K @ np.column_stack([R[:, 0], R[:, 1], t])
-        q = M0 @ X
-        q = q / q[2]
-        p0 = Ms[0] @ q
-        p1 = Ms[1] @ q
-        blur_px = float(np.max(np.hypot(*(p0[:2] / p0[2] - p1[:2] / p1[2]))))
-        self.last_blur_px = blur_px
-        k = int(min(12, math.ceil(blur_px / 2.0) + 1))  # sub-poses at most 2 px apart at the black ring
-        self.last_subframes = k
-        if blur_px < 0.2:
-            return
-        acc = self.acc
-        acc[...] = 0
-        gx, gy = np.meshgrid(np.linspace(0, self.W - 1, 5), np.linspace(0, self.H - 1, 5))
-        grid = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
-        for j in range(k):
-            tj = t_mid + shutter * ((j + 0.5) / k - 0.5)
-            Rj, tvj, _ = camera_pose(self.scene, sl, tj, frame)
-            M = K @ np.column_stack([Rj[:, 0], Rj[:, 1], tvj]) @ to_board @ Kinv
-            # the sub-pose motion is a fraction of a degree: its homography is affine to < 0.01 px
-            # over the frame, and an affine warp is twice as fast
-            q = M @ grid
-            A = np.linalg.lstsq(grid.T, (q[:2] / q[2]).T, rcond=None)[0].T
-            cv2.accumulate(cv2.warpAffine(self.lin, A, (self.W, self.H), flags=cv2.INTER_LINEAR,
-                                          borderMode=cv2.BORDER_REPLICATE), acc)
-        np.multiply(acc, 1.0 / k, out=self.lin)
-
     def render(self, sl: SliceTruth, frame: int, tex: NDArray, *, exposure: float, shutter: float,
-               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), C_L=None) -> tuple[NDArray[np.uint8], float]:
+               noise: bool = True, noise_offset: tuple[int, int] = (0, 0), C_L=None, shading=None,
+               tex_blurred: bool = False) -> tuple[NDArray[np.uint8], float]:
         """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter)."""
         s = self.scene.settings
-        lin = self.render_lin(sl, frame, tex, shutter=shutter, C_L=C_L)
+        lin = self.render_lin(sl, frame, tex, shutter=shutter, C_L=C_L, shading=shading, tex_blurred=tex_blurred)
         meter = finish_frame(lin, float(exposure), self.bank, int(noise_offset[0]), int(noise_offset[1]),
                              float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
                              self.lut, self.out_u8, 4)
         return self.out_u8, float(meter)
+
+    def yuvj420(self) -> NDArray[np.uint8]:
+        """The last rendered image as JFIF YCbCr 4:2:0 planes stacked (H·3/2, W), for the encoder."""
+        H, W = self.H, self.W
+        flat = self.yuv.reshape(-1)
+        Y = flat[: H * W].reshape(H, W)
+        U = flat[H * W: H * W + H * W // 4].reshape(H // 2, W // 2)
+        V = flat[H * W + H * W // 4:].reshape(H // 2, W // 2)
+        rgb_to_yuvj420(self.out_u8, Y, U, V)
+        return self.yuv

@@ -63,7 +63,11 @@ class GantrySettings:
     white_albedo: float = 0.88
     base_albedo: float = 0.30
     led_beam_deg: float = 20.0  # full width at half maximum of the frosted 20° optics
-    shade_every: int = 6  # render the material exactly every n-th frame, blend linearly between
+    # the material and the board's shading are rendered exactly at key frames at most this many
+    # degrees of arm rotation apart and blended linearly between (0: every frame). At 6° the
+    # blended frames differ from exact ones by 0.2-0.6 % RMS (glossy materials) to 3 % (fabric38,
+    # whose micro-parallax ghosts) on the sample and < 1 % on the black reference
+    shade_step_deg: float = 6.0
     render_pitch_mm: float | None = None  # sample texture pitch; None: about one camera pixel
     calibration_views: int = 14
     truth_size: int = 300  # texels of truth/reference.zarr over the crop
@@ -73,6 +77,12 @@ class GantrySettings:
     @property
     def frames_per_slice(self) -> int:
         return int(round(self.seconds_per_slice * self.fps))
+
+    @property
+    def shade_every(self) -> int:
+        """Frames between key frames (see ``shade_step_deg``)."""
+        deg_per_frame = 360.0 / max(self.frames_per_slice, 1)
+        return max(1, int(self.shade_step_deg / deg_per_frame + 1e-9))
 
     @property
     def focal_px(self) -> float:
