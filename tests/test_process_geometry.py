@@ -125,3 +125,24 @@ def test_light_and_view_angles_in_the_tilted_sample_frame():
     v = L - np.array([0, 0, -0.2])
     assert ti2 == pytest.approx(np.degrees(np.arccos(n @ v / np.linalg.norm(v))), abs=1e-9)
     assert abs(ti2 - ti) > 0.01
+
+
+def test_cubic_warp_keeps_detail_that_bilinear_blurs():
+    """Resampling a band-limited texture at random sub-pixel positions: bicubic stays close to
+    the analytic values, bilinear low-passes them (the reason for the cubic default)."""
+    from btfscan.process import ProcessSettings
+    from btfscan.process._register import warp
+
+    yy, xx = np.mgrid[0:128, 0:128].astype(np.float64)
+    f = lambda x, y: np.sin(0.9 * x) * np.cos(0.7 * y) + 0.5 * np.sin(0.4 * x + 0.5 * y)  # noqa: E731
+    img = np.repeat(f(xx, yy)[..., None], 3, axis=2).astype(np.float32)
+    rng = np.random.default_rng(3)
+    pm = np.stack([xx[8:-8, 8:-8] + rng.random((112, 112)), yy[8:-8, 8:-8] + rng.random((112, 112))], -1)
+    pm = pm.astype(np.float32)
+    truth = f(pm[..., 0], pm[..., 1])
+    err = {i: np.sqrt(np.mean((warp(img, pm, interpolation=i)[..., 1] - truth) ** 2))
+           for i in (cv2.INTER_LINEAR, cv2.INTER_CUBIC)}
+    assert err[cv2.INTER_CUBIC] < 0.5 * err[cv2.INTER_LINEAR]
+    assert ProcessSettings().warp_interpolation == "cubic"
+    with pytest.raises(BtfscanError, match="warp_interpolation"):
+        ProcessSettings(warp_interpolation="nearest")

@@ -164,7 +164,7 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     """PSNR of the BTF reconstructed from ``process(simulate(M))`` and from ``sparse(M)``, both
     against the capture's dense reference ``truth/reference.zarr`` (issue 4: within 1.5 dB).
 
-    The processed slice set is sampled (bilinearly, at the reference's texel centres) onto the
+    The processed slice set is sampled (bicubically, at the reference's texel centres) onto the
     reference's texel grid first, so both reconstructions share grid and pitch with it.
     """
     import tomllib
@@ -188,7 +188,11 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
     v = c / ds.pixel_pitch_mm + ds.height / 2 - 0.5  # row r at y = −c_r (row 0 at max y)
     mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
-    imgs = np.stack([cv2.remap(ds.image(k), mx, my, cv2.INTER_LINEAR) for k in range(ds.n_images)])
+    # bicubic: the reference and the sparse path are point samples at these centres; bilinear
+    # interpolation would low-pass the processed path alone (variance 1/6 crop px² per axis)
+    imgs = np.stack([cv2.remap(np.asarray(ds.image(k), np.float32), mx, my, cv2.INTER_CUBIC)
+                     for k in range(ds.n_images)])
+    imgs = np.clip(imgs, 0.0, None)
     small = write_imageset(work / "processed-small.zarr", imgs, ds.directions, kind="slices", sampling="slices",
                            slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32")
     alpha = ds.slices[0].arm_offset

@@ -26,6 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
     p.add_argument("--dtype", default=d.dtype, choices=("float16", "float32"))
+    p.add_argument("--warp", default=d.warp_interpolation, choices=("linear", "cubic", "lanczos"),
+                   help="interpolation of the raw frame at the registered texels (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)
 
@@ -50,7 +52,7 @@ def _run(args: argparse.Namespace) -> int:
 
     s = dataclasses.replace(ProcessSettings(), fit_plane=not args.no_plane_fit, resample=not args.no_resample,
                             colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
-                            dtype=args.dtype)
+                            dtype=args.dtype, warp_interpolation=args.warp)
     path = process_capture(args.capture, args.out, report=args.report, settings=s, progress=not args.no_progress)
     print(path)
     return 0

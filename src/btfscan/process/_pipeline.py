@@ -90,7 +90,7 @@ class ProcessSettings:
     fit_plane: bool = True
     plane_frames_per_slice: int = 6
     plane_fit_size: int = 96
-    plane_pca_k: int = 3
+    plane_pca_k: int = 6  # 3 left the lighting variation of rough samples in the residual and biased the height
     plane_height_range_mm: tuple[float, float] = (0.0, 1.0)
     plane_prior_height_mm: float = 0.2  # kept when the sample has no texture to align (SPEC §3: ≥ 0.1 mm)
     plane_min_gain: float = 0.05
@@ -98,8 +98,17 @@ class ProcessSettings:
     black_per_point_brdf: bool = True
     black_beam_model: bool = True  # divide by the LED's modelled irradiance before interpolating
     resample: bool = True
+    # interpolation of the raw frame at the registered texels: bicubic keeps the frame's resolution
+    # (bilinear at random sub-pixel offsets is a low-pass of variance 1/6 px² per axis, which cost
+    # 0.3 dB of per-image PSNR against the truth; see docs/processing.md, accuracy)
+    warp_interpolation: str = "cubic"
     colour: bool = True
     dtype: str = "float16"
+
+    def __post_init__(self):
+        if self.warp_interpolation not in ("linear", "cubic", "lanczos"):
+            raise BtfscanError(f"warp_interpolation must be 'linear', 'cubic' or 'lanczos', "
+                               f"got {self.warp_interpolation!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -112,6 +121,9 @@ class ProcessSettings:
         return {k: d[k] for k in d if any(k.startswith(n) for n in prefix_or_names)}
 
 
+_WARP_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+
+
 def search_window(settings: ProcessSettings, n_frames: int) -> int:
     """± frames searched for the sharpest frame: the paper's ±4 at 900 frames a turn, scaled
     to the video's length (so short test captures keep the same angular window)."""
@@ -122,7 +134,7 @@ def search_window(settings: ProcessSettings, n_frames: int) -> int:
 
 _SELECT_KEYS = ("step_deg", "window", "n_bright", "specular_offset_deg", "dark", "saturated", "rotation_rounds")
 _PLANE_KEYS = ("fit_plane", "plane_")
-_SLICE_KEYS = ("black_", "resample")
+_SLICE_KEYS = ("black_", "resample", "warp_")
 
 
 def _layout(board) -> BoardLayout:
@@ -483,7 +495,8 @@ def process_capture(
             raw = imgs[i]
             lin = linearize(raw, rig.camera.response)
             pm = projection_map(rvec, tvec, cam.K, cam.dist, size=n_px, pitch_mm=pitch, plane=plane)
-            crop = warp(lin, pm)
+            crop = warp(lin, pm, interpolation=_WARP_INTERPOLATION[settings.warp_interpolation])
+            np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
             tv, pv = view_angles(rvec, tvec, plane)
             C = camera_centre(rvec, tvec)
             L = light_position(spec, pv, distance_mm=rig.gantry.light_distance_mm)

@@ -28,8 +28,6 @@ from btfscan import __version__
 from btfscan._errors import BtfscanError
 from btfscan.io._capture import (
     Calibration,
-    Camera,
-    Gantry,
     Rig,
     default_chart_path,
     default_rig,
@@ -51,10 +49,8 @@ from btfscan.simulate._gantry_scene import (
     camera_pose,
     centre_directions,
     irradiance,
-    light_azimuth,
     light_position,
     nominal_phi_v,
-    phi_v_at,
 )
 
 __all__ = ["GantrySettings", "simulate", "make_rig", "load_material"]

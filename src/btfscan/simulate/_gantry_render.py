@@ -27,7 +27,6 @@ from btfscan.simulate._gantry_scene import (
     camera_pose,
     irradiance,
     light_position,
-    phi_v_at,
     plane_homographies,
 )
 
