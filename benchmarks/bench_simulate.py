@@ -58,7 +58,10 @@ def _one(seconds: float, work: Path) -> dict:
     with _PeakRSS() as mem:
         simulate(MATERIAL, out, settings=s, progress=False)
     wall = time.perf_counter() - t0
-    frames = 8 * s.frames_per_slice
+    from btfscan.simulate._gantry import make_rig
+    from btfscan.simulate._gantry_scene import build_scene
+
+    frames = sum(sl.n_frames for sl in build_scene(s, make_rig(s)).slices)  # ≥ 8 × seconds × fps: full turns
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     shutil.rmtree(out, ignore_errors=True)
     return {"seconds_per_slice": seconds, "frames": frames, "wall_s": round(wall, 2),

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
             failed.append(name)
             result = {"error": traceback.format_exc(limit=3)}
-        result["wall_s"] = round(time.perf_counter() - t0, 2)
+        result["benchmark_wall_s"] = round(time.perf_counter() - t0, 2)  # the whole benchmark, setup included
         (args.out / f"{name}.json").write_text(json.dumps(result, indent=2, default=float))
         summary["results"][name] = result
         print(json.dumps(result, indent=2, default=float), flush=True)

@@ -112,6 +112,37 @@ def test_height_and_tilt_fit_recovers_the_sample_plane():
     assert np.linalg.norm(centre - true_px.reshape(2)) < 0.5
 
 
+def _plane_stack(truth, tex):
+    frames, poses = [], []
+    for tv_, pv_ in [(30, 0), (30, 90), (30, 180), (30, 270), (65, 45), (65, 135), (65, 225), (65, 315)]:
+        rv, tv, img = _view(tv_, pv_, plane=truth, tex=tex)
+        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        det = detect_border(g.astype(np.uint8), LAYOUT, K)
+        frames.append(cv2.GaussianBlur(g, (0, 0), 1.0))
+        poses.append(solve_pose(det.corners, LAYOUT, K))
+    return frames, poses
+
+
+def test_unconstrained_height_keeps_the_prior_and_still_fits_the_tilt():
+    # texture on the border plane itself (as a high-relief sample's tops): the height criterion
+    # has its minimum at h = 0, so no gain over the border plane; the tilt is still visible
+    prior = SamplePlane(0.2)
+    truth = SamplePlane(0.0, 0.0012, -0.0008)
+    frames, poses = _plane_stack(truth, noise_texture(5, cells=160, smooth=1.0))
+    fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8), x0=prior)
+    assert not fit.constrained and fit.tilt_fitted
+    assert fit.plane.height_mm == prior.height_mm
+    assert fit.plane.tilt_x == pytest.approx(truth.tilt_x, abs=0.0004)
+    assert fit.plane.tilt_y == pytest.approx(truth.tilt_y, abs=0.0004)
+    # an untextured sample constrains neither: the prior is kept as it is
+    def flat(x, y):
+        return np.full(np.shape(x) + (3,), 0.5)
+
+    frames, poses = _plane_stack(SamplePlane(0.3, 0.004, 0.0), flat)
+    fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8), x0=prior)
+    assert not fit.constrained and not fit.tilt_fitted and fit.plane == prior
+
+
 def test_light_and_view_angles_in_the_tilted_sample_frame():
     plane = SamplePlane(0.2, 0.01, 0.0)
     R = sample_frame_rotation(plane)

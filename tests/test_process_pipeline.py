@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import pytest
 import tomli_w
@@ -209,9 +210,38 @@ def test_missing_targets(capture, tmp_path, capsys):
 
 def test_frames_without_border(capture, tmp_path, capsys):
     cap = _copy(capture, tmp_path)
-    grey = [np.full((270, 480, 3), 90 + (k % 3), np.uint8) for k in range(FRAMES)]
+    grey = [np.full((270, 480, 3), 90 + 2 * (k in (20, 50)), np.uint8) for k in range(FRAMES)]
     _write_video(cap / "videos" / "axial_30_65.avi", grey)
     _run_fails(cap, tmp_path, capsys, r"slice axial_30_65 .*frame \d+: the white border could not be found")
+
+
+def test_a_frame_without_border_is_replaced_by_a_neighbour(processed, capture, tmp_path, capsys):
+    path0, _, _ = processed
+    ds0 = open_imageset(path0)
+    sl = [i for i, s in enumerate(ds0.slices) if s.name == "axial_30_65"][0]
+    chosen = zarr.open_group(str(path0), mode="r")["frame_index"][...][ds0.slice_index == sl]
+    grid = np.abs(((ds0.directions[ds0.slice_index == sl, 3] + 7.5) % 15) - 7.5) < 1e-6
+    target = int(chosen[grid][4])  # a grid frame the first run chose
+    cap = _copy(capture, tmp_path)
+    path = cap / "videos" / "axial_30_65.avi"
+    with av.open(str(path)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    f = np.ascontiguousarray(frames[target])
+    h, w = f.shape[:2]
+    for a in np.radians([0, 45, 90, 135]):  # dark cuts through the white border: no quadrilateral left
+        d = np.array([np.cos(a), np.sin(a)]) * w
+        cv2.line(f, tuple(int(v) for v in (w / 2 - d[0], h / 2 - d[1])),
+                 tuple(int(v) for v in (w / 2 + d[0], h / 2 + d[1])), (0, 0, 0), 9)
+    frames[target] = f
+    _write_video(path, frames)
+    out = tmp_path / "o.zarr"
+    rc = main(["process", str(cap), "--out", str(out), "--no-progress", "--window", "1"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert re.search(rf"warning: .*axial_30_65.*frame {target}\b.*using a neighbouring frame", err), err
+    ds = open_imageset(out)
+    fr = zarr.open_group(str(out), mode="r")["frame_index"][...][ds.slice_index == sl].tolist()
+    assert target not in fr and (target - 1 in fr or target + 1 in fr)
 
 
 def test_frames_too_dark(capture, tmp_path, capsys):

@@ -47,7 +47,11 @@ def test_videos_decode_with_stated_format(capture):
             assert (st.codec_context.width, st.codec_context.height) == s.resolution
             assert float(st.average_rate) == pytest.approx(s.fps)
             frames = [f.to_ndarray(format="rgb24") for f in c.decode(st)]
-        assert len(frames) == s.frames_per_slice
+        # at least seconds × fps, and a full turn of the arm at its (randomly off) true speed
+        sl = next(x for x in build_scene(s, make_rig(s)).slices if x.entry.name == entry.name)
+        assert len(frames) == sl.n_frames >= s.frames_per_slice
+        assert 360.0 <= abs(sl.speed_deg_s) * len(frames) / s.fps < 360.0 + abs(sl.speed_deg_s) / s.fps + 1e-6 \
+            or len(frames) == s.frames_per_slice
         assert frames[0].shape == (s.resolution[1], s.resolution[0], 3)
         assert path.name == f"{entry.name}.avi"
     assert len(cap.calibration) == s.calibration_views
@@ -59,7 +63,7 @@ def test_truth_directions_follow_the_arm_coupling(capture):
     out, s = capture
     cap = load_capture(out)
     meta, cols = load_truth(cap)
-    assert len(cols["frame"]) == 8 * s.frames_per_slice
+    assert len(cols["frame"]) == sum(sl.n_frames for sl in build_scene(s, make_rig(s)).slices)
     assert 0.1 <= meta["sample_depth_mm"] <= 0.5
     alpha = cap.rig.gantry.arm_offset_deg
     for e in cap.rig.slices:
@@ -315,3 +319,23 @@ def test_key_frames_follow_the_shading_step():
     assert GantrySettings(seconds_per_slice=6, shade_step_deg=4).shade_every == 2
     assert GantrySettings(seconds_per_slice=4, shade_step_deg=4).shade_every == 1
     assert GantrySettings(shade_step_deg=0).shade_every == 1
+
+
+def test_supersampling_integrates_sub_pixel_texture():
+    """fabric38's 0.02 mm fibres alias when each texel is one point sample; the mean of N×N
+    point samples converges to the texel's area average (the sensor's pixel integration)."""
+    imgs = {}
+    for ss in (1, 2, 4):
+        scene, r, _ = _renderer(res=(320, 180), material="fabric38", render_supersample=ss, render_pitch_mm=0.1)
+        _, _, C, L = r.pose(scene.slices[0], 10)
+        imgs[ss] = r.sample_texture(C, L)
+        assert imgs[ss].shape == imgs[1].shape  # same texel grid, only more samples per texel
+    ref = imgs[4]
+
+    def err(ss):
+        return np.sqrt(np.mean((imgs[ss] - ref) ** 2)) / ref.mean()
+
+    assert err(1) > 0.1  # one point sample per 0.1 mm texel misses most of the fibres' average
+    assert err(2) < 0.5 * err(1)
+    # the texel mean is unbiased either way: supersampling changes detail, not brightness
+    assert abs(imgs[1].mean() / ref.mean() - 1) < 0.03

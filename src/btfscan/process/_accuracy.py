@@ -35,6 +35,17 @@ def _tilt_rotation(tilt_deg) -> np.ndarray:
     return ry @ rx
 
 
+def _truth_rows(cap, ds, cols: dict, frames: np.ndarray) -> np.ndarray:
+    """Row of truth/frames.csv of every image of the slice set (by slice name and frame index)."""
+    order = sorted(cap.rig.slices, key=cap.rig.canonical_index)
+    names = [order[i].name for i in ds.slice_index]
+    key = {(s, int(f)): i for i, (s, f) in enumerate(zip(cols["slice"], cols["frame"]))}
+    try:
+        return np.array([key[(n, int(f))] for n, f in zip(names, frames)])
+    except KeyError as exc:
+        raise BtfscanError(f"{cap.root}/truth/frames.csv: no row for slice/frame {exc}") from None
+
+
 def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> dict:
     """Metrics of a processed slice set against the capture's truth (see :data:`TARGETS`)."""
     import zarr
@@ -52,13 +63,7 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
     meas = np.asarray(g["measured_directions"][...])
     kscale = np.asarray(g["exposure_factor"][...])
     prov = ds.provenance
-    order = sorted(cap.rig.slices, key=cap.rig.canonical_index)
-    names = np.array([order[i].name for i in ds.slice_index])
-    key = {(s, int(f)): i for i, (s, f) in enumerate(zip(cols["slice"], cols["frame"]))}
-    try:
-        rows = np.array([key[(n, int(f))] for n, f in zip(names, frames)])
-    except KeyError as exc:
-        raise BtfscanError(f"{cap.root}/truth/frames.csv: no row for slice/frame {exc}") from None
+    rows = _truth_rows(cap, ds, cols, frames)
     d_tv = meas[:, 2] - cols["theta_v"][rows]
     d_pv = circular_difference(meas[:, 3], cols["phi_v"][rows])
     d_ti = meas[:, 0] - cols["theta_i"][rows]
@@ -148,7 +153,7 @@ def write_docs_table(docs: str | os.PathLike, name: str, result: dict, *, comman
             if line.startswith("| ") and not line.startswith("| capture") and not line.startswith("| target"):
                 rows[line.split("|")[1].strip()] = line
     rows[name] = format_row(name, result)
-    body = "\n".join([f"Rows written by `{command}` (one row per capture; see the commands below).", "",
+    body = "\n".join([f"Rows written by `{command}` (one row per capture; see the commands above).", "",
                       *_HEADER, *rows.values(), _TARGET])
     block = f"<!-- accuracy:start -->\n{body}\n<!-- accuracy:end -->"
     if m:
@@ -206,3 +211,104 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
     out["method"] = method
     return out
+
+
+def _rig_view(mat, size: int, pitch: float, R_t: np.ndarray, depth: float, cam: np.ndarray,
+              led: np.ndarray) -> np.ndarray:
+    """The material at ``size``² texel centres of the tilted, lowered sample plane, each texel lit
+    and seen along its own vectors to the LED at ``led`` and the camera centre ``cam`` (board mm)."""
+    X, Y = mat.texel_centres(size, pitch)
+    XX, YY = np.meshgrid(X, Y)
+    pts = np.stack([XX, YY, np.zeros_like(XX)], -1) @ R_t.T + np.array([0.0, 0.0, -depth])
+    wi, wo = led - pts, cam - pts
+    wi = (wi / np.linalg.norm(wi, axis=-1, keepdims=True)) @ R_t  # board → sample frame
+    wo = (wo / np.linalg.norm(wo, axis=-1, keepdims=True)) @ R_t
+    return mat.shade(wi[None], wo[None], size=size, pitch_mm=pitch)[0].astype(np.float64)
+
+
+def model_images(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
+                 images: list[int] | None = None, *, supersample: int = 4):
+    """The material model for images of a processed slice set of a simulated capture.
+
+    Yields ``(k, P, directional, rig, rig_area)`` per image ``k`` (default: the φv = 0° grid image
+    of every slice): the processed crop P, and the model at the crop's texel centres, once for
+    the image's labelled directions (as the reference BTF and the sparse path see it) and once
+    with every texel's own light and view vector from the truth's LED and camera positions and
+    sample plane (what an ideal camera on this rig sees); ``rig_area`` is the latter averaged
+    over each texel's area (``supersample``² points), what an ideal sensor of the crop's pitch
+    integrates. All (H, W, 3) float64.
+    """
+    import zarr
+
+    from btfscan.io import load_capture, load_truth, open_imageset
+    from btfscan.materials import get_material
+
+    cap = load_capture(capture_dir)
+    if cap.truth is None:
+        raise BtfscanError(f"{cap.root}: no truth/ folder (only simulated captures can be checked)")
+    meta, cols = load_truth(cap)
+    ds = open_imageset(slices_path, kind="slices")
+    frames = np.asarray(zarr.open_group(str(ds.path), mode="r")["frame_index"][...])
+    rows = _truth_rows(cap, ds, cols, frames)
+    if images is None:
+        images = [int(np.flatnonzero((ds.slice_index == sl) & (np.abs(ds.directions[:, 3]) < 1e-6))[0])
+                  for sl in np.unique(ds.slice_index)]
+    mat = get_material(meta["material"], seed=int(meta.get("material_seed", 0)))
+    n, pitch = ds.width, ds.pixel_pitch_mm
+    R_t = _tilt_rotation(meta.get("sample_tilt_deg", [0.0, 0.0]))
+    depth = float(meta["sample_depth_mm"])
+    for k in images:
+        r = rows[k]
+        cam = np.array([cols[f"camera_{c}"][r] for c in "xyz"])
+        led = np.array([cols[f"light_{c}"][r] for c in "xyz"])
+        P = np.asarray(ds.image(k), np.float64)
+        A = mat.evaluate(np.asarray(ds.directions[k])[None], size=n, pitch_mm=pitch)[0].astype(np.float64)
+        B = _rig_view(mat, n, pitch, R_t, depth, cam, led)
+        fine = _rig_view(mat, n * supersample, pitch / supersample, R_t, depth, cam, led)
+        B_area = fine.reshape(n, supersample, n, supersample, 3).mean(axis=(1, 3))
+        yield int(k), P, A, B, B_area
+
+
+def error_budget(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, *,
+                 images: list[int] | None = None, blur_sigmas_px=(0.0, 0.4, 0.6, 0.8, 1.0, 1.2)) -> dict:
+    """Where the per-image error of a processed slice set comes from, at full crop resolution.
+
+    For each image (default: the φv = 0° grid image of every slice; see :func:`model_images`):
+
+    * ``total``: rel. RMS of P − directional (the error the reference comparison sees: the
+      reference BTF and the sparse path are point samples at the texel centres);
+    * ``geometry``: rig − directional, the finite arm distances (light and view vary across the
+      sample), which processing does not undo (nor does the paper);
+    * ``sub_texel``: rig − rig_area, texture detail finer than the crop's pitch, which point
+      samples alias and no sensor of this pitch can record;
+    * ``camera``: P − rig_area, split into ``camera_blur`` (the part that the best-fitting
+      Gaussian blur of rig_area, ``blur_sigma_px``, explains: optics, motion blur, interpolation)
+      and what remains, itself split into its smooth part ``compensation_low_freq`` (a Gaussian of
+      8 px: exposure/light compensation error) and ``noise`` (sensor noise, JPEG, and any fine
+      structure the blur model does not explain).
+
+    Values are RMS differences relative to the mean of the directional model, per image and as
+    the root-mean-square over the images; the parts add in quadrature only approximately.
+    """
+    def rel(a, b, ref):
+        return float(np.sqrt(np.mean((a - b) ** 2)) / ref)
+
+    def blur(x, s):
+        return cv2.GaussianBlur(x, (0, 0), s) if s > 0 else x
+
+    per = []
+    for k, P, A, B, Ba in model_images(capture_dir, slices_path, images):
+        ref = float(A.mean())
+        fits = {s: rel(P, blur(Ba, s), ref) for s in blur_sigmas_px}
+        sigma = min(fits, key=fits.get)
+        cam_err = rel(P, Ba, ref)
+        resid = P - blur(Ba, sigma)
+        low = cv2.GaussianBlur(resid, (0, 0), 8.0)  # smooth over ~0.6 mm: shading, not texture or noise
+        per.append({"image": k, "total": rel(P, A, ref), "geometry": rel(B, A, ref), "sub_texel": rel(B, Ba, ref),
+                    "camera": cam_err, "blur_sigma_px": float(sigma),
+                    "camera_blur": float(np.sqrt(max(cam_err**2 - fits[sigma] ** 2, 0.0))),
+                    "compensation_low_freq": rel(low, 0.0, ref), "noise": rel(resid, low, ref)})
+    keys = ("total", "geometry", "sub_texel", "camera", "camera_blur", "compensation_low_freq", "noise")
+    summary = {k: float(np.sqrt(np.mean([p[k] ** 2 for p in per]))) for k in keys}
+    summary["blur_sigma_px_median"] = float(np.median([p["blur_sigma_px"] for p in per]))
+    return {"images": per, "rms": summary}

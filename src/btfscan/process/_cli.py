@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import dataclasses
 
 from btfscan.process._pipeline import ProcessSettings
@@ -44,6 +45,9 @@ def register(subparsers) -> None:
     a.add_argument("--end-to-end", default=None, metavar="WORK_DIR",
                    help="also reconstruct process(simulate(M)) and sparse(M) and compare their PSNR against "
                    "truth/reference.zarr (needs a fine reference: simulate --truth-size >= 48)")
+    a.add_argument("--budget", action="store_true",
+                   help="also split the per-image error at full resolution into rig geometry, camera blur "
+                   "and noise/compensation (one grid image per slice; see docs/processing.md)")
     a.set_defaults(func=_accuracy)
 
 
@@ -54,6 +58,10 @@ def _run(args: argparse.Namespace) -> int:
                             colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
                             dtype=args.dtype, warp_interpolation=args.warp)
     path = process_capture(args.capture, args.out, report=args.report, settings=s, progress=not args.no_progress)
+    from btfscan.io import open_imageset
+
+    for w in open_imageset(path).provenance.get("warnings", []):
+        print(f"warning: {w}", file=sys.stderr)
     print(path)
     return 0
 
@@ -69,6 +77,10 @@ def _accuracy(args: argparse.Namespace) -> int:
         from btfscan.process._accuracy import end_to_end
 
         r.update(end_to_end(args.capture, args.slices, args.end_to_end))
+    if args.budget:
+        from btfscan.process._accuracy import error_budget
+
+        r["error_budget"] = error_budget(args.capture, args.slices)["rms"]
     print(json.dumps(r, indent=1))
     if args.docs:
         name = args.name or Path(args.capture).name

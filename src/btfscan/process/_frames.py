@@ -249,7 +249,7 @@ def select_frames(
     window: int = 4,
     n_bright: int = 2,
     specular_offset_deg: float = 1.0,
-    min_separation_deg: float = 30.0,
+    min_separation_deg: float = 10.0,  # as the sparse path (simulate._sparse.BRIGHTEST_SEPARATION_DEG)
     dark: float = 3.0,
     saturated: float = 0.5,
     label: str = "slice",

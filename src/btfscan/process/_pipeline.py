@@ -443,7 +443,7 @@ def process_capture(
                                x0=SamplePlane(settings.plane_prior_height_mm), min_gain=settings.plane_min_gain)
         plane_fit = {"plane": fit.plane.to_dict(), "residual": fit.residual,
                      "residual_at_zero": fit.residual_at_zero, "evaluations": fit.evaluations,
-                     "constrained": fit.constrained}
+                     "constrained": fit.constrained, "tilt_fitted": fit.tilt_fitted}
         cache.save(pkey, {}, plane_fit)
     plane = SamplePlane(**plane_fit["plane"])
     timer.add("plane", time.perf_counter() - t0)
@@ -577,8 +577,15 @@ def process_capture(
     de_before = de_after = None
     ref = chart.rgb
     allv = np.concatenate([r["chart"][[i for i, ro in enumerate(r["roles"]) if ro == "grid"]] for r in results])
-    mean_meas = np.nanmedian(allv, axis=0)  # (24, 3)
+    seen = np.any(np.all(np.isfinite(allv), axis=2), axis=0)  # patches readable in at least one frame
+    mean_meas = np.full(allv.shape[1:], np.nan)
+    mean_meas[seen] = np.nanmedian(allv[:, seen], axis=0)  # (24, 3)
     okc = np.all(np.isfinite(mean_meas), axis=1)
+    chart_warnings = []
+    if not okc.all():
+        missing = ", ".join(chart.names[i] for i in np.flatnonzero(~okc))
+        chart_warnings.append(f"{capture.chart}: patches {missing} saturated or unreadable in every grid frame; "
+                              f"colour matrix fitted on the other {int(okc.sum())}")
     if okc.sum() < 6:
         raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} patches "
                            "unsaturated in the frames); expected it on the black ring at chart.center_mm")
@@ -597,7 +604,7 @@ def process_capture(
             "camera": cam.to_dict(), "plane": plane_fit, "colour_matrix": M.tolist(),
             "delta_e2000_mean": float(np.mean(de_after)), "delta_e2000_before_mean": float(np.mean(de_before)),
             "rotation": {r["entry"].name: r["rotation"] for r in results},
-            "warnings": [w for r in results for w in r["warnings"]], "stage_times_s": timer.times}
+            "warnings": [w for r in results for w in r["warnings"]] + chart_warnings, "stage_times_s": timer.times}
     with create_imageset(out, directions=dirs, height=n_px, width=n_px, kind="slices", sampling="slices",
                          dtype=settings.dtype, pixel_pitch_mm=pitch, provenance=prov, slice_index=sidx,
                          slices=specs) as w:

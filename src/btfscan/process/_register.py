@@ -390,7 +390,8 @@ class PlaneFit:
     residual: float
     residual_at_zero: float
     evaluations: int
-    constrained: bool = True  # False: the stack did not constrain the plane, the prior was kept
+    constrained: bool = True  # False: the stack did not constrain the height, the prior height was kept
+    tilt_fitted: bool = True  # the tilt was fitted (at the prior height when not constrained)
 
 
 def fit_sample_plane(
@@ -449,9 +450,16 @@ def fit_sample_plane(
                           options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxiter": 200})
     p = r.x
     best = float(r.fun)
-    # an untextured or featureless sample does not constrain the plane: keep the prior
-    if not (res0 - best > min_gain * max(res0, 1e-12)):
-        prior = x0 or SamplePlane()
-        return PlaneFit(prior, float(cost(np.array([prior.height_mm, prior.tilt_x, prior.tilt_y]))), res0,
+    if res0 - best > min_gain * max(res0, 1e-12):
+        return PlaneFit(SamplePlane(float(p[0]), float(p[1]), float(p[2])), best, res0, n_eval[0])
+    # the height is not constrained: the stack aligns no better anywhere than on the border plane.
+    # Either the sample is untextured (the residual is flat: keep the prior) or its relief aligns
+    # best there (fabric04: the visible tops, not the mean plane, which the prior height stands
+    # for): then the tilt of that best alignment is still seen and kept, at the prior height
+    prior = x0 or SamplePlane()
+    c_prior = float(cost(np.array([prior.height_mm, prior.tilt_x, prior.tilt_y])))
+    if c_prior - best > min_gain * max(c_prior, 1e-12):
+        tilted = SamplePlane(prior.height_mm, float(p[1]), float(p[2]))
+        return PlaneFit(tilted, float(cost(np.array([tilted.height_mm, tilted.tilt_x, tilted.tilt_y]))), res0,
                         n_eval[0], constrained=False)
-    return PlaneFit(SamplePlane(float(p[0]), float(p[1]), float(p[2])), best, res0, n_eval[0])
+    return PlaneFit(prior, c_prior, res0, n_eval[0], constrained=False, tilt_fitted=False)

@@ -139,8 +139,7 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
                  counter=None, frames: range | None = None) -> dict[str, np.ndarray]:
     """Render every frame of slice ``sl`` (to ``video`` if given); returns its truth columns."""
     s = scene.settings
-    n = s.frames_per_slice
-    frames = frames if frames is not None else range(n)
+    frames = frames if frames is not None else range(sl.n_frames)
     rng = np.random.default_rng([s.seed, 1000 + sl.index])
     target = _auto_exposure_target(s)
     every = max(1, int(s.shade_every))
@@ -182,7 +181,7 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             # the material and the board's shading are rendered exactly every `every` frames and
             # blended linearly in between (they change slowly with the arm's angle)
             ka = (f // every) * every
-            kb = min(ka + every, n - 1)
+            kb = min(ka + every, sl.n_frames - 1)
             Ta, Ga = key_layers(ka)
             if kb == ka or f == ka:
                 tex, shade = Ta, Ga
@@ -377,7 +376,7 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
     shutil.copy(default_chart_path(), tmp / "targets" / "chart.toml")
     scene = build_scene(s, rig)
     grid = undistorted_grid(scene.K, scene.dist, W, H)
-    n_total = s.frames_per_slice * len(rig.slices)
+    n_total = sum(sl.n_frames for sl in scene.slices)
     results: dict[int, dict] = {}
     counter = mp.get_context("spawn").Value("l", 0)
     workers = max(1, min(int(s.workers), len(rig.slices), os.cpu_count() or 1))
@@ -387,17 +386,22 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                       board=board_textures(scene, min(0.75 / px_per_mm, 0.25)))
     bar = tqdm(total=n_total, desc=f"simulate {getattr(mat, 'name', material)}", unit="frame",
                disable=None if progress else True)
+    calib_dir = tmp / rig.calibration.path
     try:
         if workers == 1:
             for k in range(len(rig.slices)):
                 results[k] = _worker(k)[1]
                 bar.update(counter.value - bar.n)
+            calib_poses = render_calibration(scene, grid, calib_dir)
         else:
             # spawned workers (a forked OpenCV thread pool can deadlock) rebuild the same scene
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=_init_worker,
                           initargs=(s, rig, material, tmp, counter)) as pool:
                 pending = pool.imap_unordered(_worker, range(len(rig.slices)))
+                # the calibration stills meanwhile, here: 8 slices split evenly over the workers,
+                # so a ninth task would only add its time to one of them
+                calib_poses = render_calibration(scene, grid, calib_dir)
                 done = 0
                 while done < len(rig.slices):
                     try:
@@ -408,8 +412,6 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                         pass
                     bar.update(counter.value - bar.n)
         bar.update(counter.value - bar.n)
-        calib_dir = tmp / rig.calibration.path
-        calib_poses = render_calibration(scene, grid, calib_dir)
         elapsed = time.perf_counter() - t_start
         if s.write_truth:
             (tmp / "truth").mkdir()

@@ -30,6 +30,10 @@ def _simulate(args: argparse.Namespace) -> int:
         if args.shade_step < 0:
             raise BtfscanError(f"--shade-step must be >= 0 degrees, got {args.shade_step}")
         kw["shade_step_deg"] = args.shade_step
+    if args.supersample is not None:
+        if args.supersample < 1:
+            raise BtfscanError(f"--supersample must be >= 1, got {args.supersample}")
+        kw["render_supersample"] = args.supersample
     path = simulate(args.material, args.out, settings=GantrySettings(**kw), progress=not args.quiet)
     if not args.quiet:
         print(path)
@@ -56,6 +60,10 @@ def register(subparsers) -> None:
     p.add_argument("--shade-step", type=float, default=None, metavar="DEG",
                    help="shade the material exactly at key frames at most DEG degrees of rotation apart, "
                    "blend between (default 6; 0: every frame)")
+    p.add_argument("--supersample", type=int, default=None, metavar="N",
+                   help="average N×N point samples of the material per texel, as a sensor integrates over "
+                   "its pixel (default 1; 2 removes most aliasing of sub-pixel texture such as fabric38's "
+                   "fibres, at ~4.6x the shading time of each key frame)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or output path")
     p.set_defaults(func=_simulate)

@@ -358,10 +358,13 @@ class SliceRenderer:
         n = int(math.ceil(2 * half_s / self.s_p))
         self.s_n = n
         self.s_half = n * self.s_p / 2
-        self.X, self.Y = material.texel_centres((n, n), self.s_p, (0.0, 0.0))
+        # each texel is the mean of ss² point samples: the pixel-area integration of a real sensor,
+        # which texture detail finer than a pixel (fabric38's 0.02 mm fibres) needs to not alias
+        self.ss = max(1, int(s.render_supersample))
+        self.X, self.Y = material.texel_centres((n * self.ss, n * self.ss), self.s_p / self.ss, (0.0, 0.0))
         Xg, Yg = np.meshgrid(self.X, self.Y)
         R = scene.R_tilt
-        self.P = scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1]  # (n, n, 3) board frame
+        self.P = scene.origin_s + Xg[..., None] * R[:, 0] + Yg[..., None] * R[:, 1]  # (n·ss, n·ss, 3) board frame
         # coarse board shading grid (board plane) and the coarse pixel grid it is evaluated on
         self.g_half = 110.0
         self.g_p = 4.0
@@ -386,17 +389,20 @@ class SliceRenderer:
     # -- per-frame pieces -----------------------------------------------------------------
     def sample_texture(self, C: NDArray, L: NDArray) -> NDArray[np.float32]:
         """Radiance of the sample in its own frame (n, n, 3) for camera centre C and LED L."""
-        n = self.s_n
-        WI, WO = np.empty((n, n, 3)), np.empty((n, n, 3))
-        F = np.empty((n, n))
+        n, ss = self.s_n, self.ss
+        m = n * ss
+        WI, WO = np.empty((m, m, 3)), np.empty((m, m, 3))
+        F = np.empty((m, m))
         sample_geometry(self.P, self.scene.R_tilt, np.asarray(C, np.float64), np.asarray(L, np.float64),
                         self.scene.settings.led_beam_deg / 2, self.scene.rig.board.sample_size_mm / 2,
-                        1.0 / self.s_p, WI, WO, F)
+                        ss / self.s_p, WI, WO, F)
         if hasattr(self.material, "shade_frame"):
             img = self.material.shade_frame(WI, WO, X=self.X, Y=self.Y)
         else:
-            img = self.material.shade(WI[None], WO[None], size=(n, n), pitch_mm=self.s_p)[0]
+            img = self.material.shade(WI[None], WO[None], size=(m, m), pitch_mm=self.s_p / ss)[0]
         img *= F.astype(np.float32)[..., None]
+        if ss > 1:
+            img = np.ascontiguousarray(img.reshape(n, ss, n, ss, 3).mean(axis=(1, 3)), dtype=np.float32)
         return img
 
     def board_shading(self, C: NDArray, L: NDArray) -> NDArray:

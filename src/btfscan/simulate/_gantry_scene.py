@@ -69,6 +69,7 @@ class GantrySettings:
     # whose micro-parallax ghosts) on the sample and < 1 % on the black reference
     shade_step_deg: float = 6.0
     render_pitch_mm: float | None = None  # sample texture pitch; None: about one camera pixel
+    render_supersample: int = 1  # point samples per texel and axis, averaged (pixel-area integration)
     calibration_views: int = 14
     truth_size: int = 300  # texels of truth/reference.zarr over the crop
     write_truth: bool = True
@@ -106,6 +107,8 @@ class SliceTruth:
     roll_deg: float
     aim_mm: tuple[float, float]  # aim offset in the arm frame (radial, tangential)
     jitter: NDArray[np.float64] = field(repr=False, default=None)  # (N, 6) rot (rad) + trans (mm)
+    n_frames: int = 0  # frames recorded: at least seconds × fps, and at least one full turn
+
 
 
 @dataclass
@@ -145,11 +148,13 @@ def build_scene(settings: GantrySettings, rig: Rig) -> Scene:
     depth = float(rng.uniform(0.1, 0.5)) if s.sample_depth_mm is None else float(s.sample_depth_mm)
     tilt = tuple(rng.uniform(-0.5, 0.5, 2)) if s.sample_tilt_deg is None else tuple(map(float, s.sample_tilt_deg))
     R_tilt = _rot_y(math.radians(tilt[1])) @ _rot_x(math.radians(tilt[0]))
-    n = s.frames_per_slice
     slices = []
     for k, e in enumerate(rig.slices):
         sgn = 1.0 if e.camera_rotation == "ccw" else -1.0
         speed = sgn * 360.0 / s.seconds_per_slice * (1 + rng.uniform(-1, 1) * s.motor_speed_error)
+        # the operator stops the recording once the arm has come round: a slow motor's video runs
+        # longer (processing needs the whole turn), a fast one's is not cut short
+        n = max(s.frames_per_slice, math.ceil(360.0 / abs(speed) * s.fps - 1e-6))
         jit = np.zeros((n, 6))
         sd = np.array([math.radians(s.jitter_rot_deg)] * 3 + [s.jitter_trans_mm] * 3)
         if np.any(sd > 0):
@@ -167,7 +172,7 @@ def build_scene(settings: GantrySettings, rig: Rig) -> Scene:
             led_phi_error=rng.uniform(-1, 1) * s.led_azimuth_error_deg,
             roll_deg=rng.uniform(-1, 1) * s.roll_error_deg,
             aim_mm=tuple(rng.uniform(-1, 1, 2) * s.aim_error_mm),
-            jitter=jit,
+            jitter=jit, n_frames=n,
         ))
     colour = np.asarray(s.camera_matrix_rgb, np.float64) @ np.diag(s.led_colour)
     return Scene(settings=s, rig=rig, K=K, dist=dist, depth_mm=depth, tilt_deg=tilt, R_tilt=R_tilt,
