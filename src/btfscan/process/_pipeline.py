@@ -88,7 +88,7 @@ class ProcessSettings:
     saturated: float = 0.5
     rotation_rounds: int = 2
     fit_plane: bool = True
-    plane_frames_per_slice: int = 6
+    plane_frames_per_slice: int = 12  # 6 left fabric78 (0.5 mm relief) 0.08 mm too deep; 12: 0.007 mm
     plane_fit_size: int = 96
     plane_pca_k: int = 6  # 3 left the lighting variation of rough samples in the residual and biased the height
     plane_height_range_mm: tuple[float, float] = (0.0, 1.0)
