@@ -90,8 +90,16 @@ def test_colour_matrix_and_delta_e():
     assert colour.delta_E(lab[0], lab[1], method="CIE 2000") == pytest.approx(2.0425, abs=1e-4)
 
 
-def test_stage_cache_keys_and_atomicity(tmp_path):
+def test_stage_cache_keys_and_atomicity(tmp_path, monkeypatch):
     c = StageCache(tmp_path / "work")
+    # another btfscan version computes its own results
+    import btfscan
+
+    k0 = c.key("scan", {"reduce": 4})
+    monkeypatch.setattr(btfscan, "__version__", "0.0.0-other")
+    assert c.key("scan", {"reduce": 4}) != k0
+    monkeypatch.undo()
+    assert c.key("scan", {"reduce": 4}) == k0
     k1 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 4})
     k2 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 2})
     assert k1 != k2 and k1.startswith("scan-")

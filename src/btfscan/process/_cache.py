@@ -60,7 +60,10 @@ class StageCache:
 
     @staticmethod
     def key(stage: str, inputs: dict) -> str:
-        blob = json.dumps({"stage": stage, **inputs}, sort_keys=True, default=_default)
+        from btfscan import __version__
+
+        # a stage's result from another btfscan version is not reused: the code may have changed
+        blob = json.dumps({"stage": stage, "btfscan": __version__, **inputs}, sort_keys=True, default=_default)
         return f"{stage}-{hashlib.sha256(blob.encode()).hexdigest()[:24]}"
 
     def _dir(self, key: str) -> Path:
