@@ -91,27 +91,6 @@ def test_pca_residual_prefers_aligned_stacks():
     assert pca_residual(shifted, 1) > 0.05
 
 
-def test_height_and_tilt_fit_recovers_the_sample_plane():
-    truth = SamplePlane(0.35, 0.004, -0.003)
-    tex = noise_texture(5, cells=160, smooth=1.0)
-    frames, poses = [], []
-    for tv_, pv_ in [(30, 0), (30, 90), (30, 180), (30, 270), (65, 45), (65, 135), (65, 225), (65, 315)]:
-        rv, tv, img = _view(tv_, pv_, plane=truth, tex=tex)
-        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        det = detect_border(g.astype(np.uint8), LAYOUT, K)
-        frames.append(cv2.GaussianBlur(g, (0, 0), 1.0))
-        poses.append(solve_pose(det.corners, LAYOUT, K))
-    fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8))
-    assert fit.plane.height_mm == pytest.approx(0.35, abs=0.05)
-    assert fit.residual < fit.residual_at_zero
-    # registering with the fitted plane puts a sample point where the truth puts it (≤ 0.5 px)
-    rv, tv = poses[5]
-    true_px, _ = cv2.projectPoints(np.array([[5.0, -4.0, truth.z(5.0, -4.0)]]), rv, tv, K, None)
-    pm = projection_map(rv, tv, K, None, size=2, pitch_mm=1.0, origin_mm=(5.0, -4.0), plane=fit.plane)
-    centre = pm.reshape(-1, 2).mean(axis=0)
-    assert np.linalg.norm(centre - true_px.reshape(2)) < 0.5
-
-
 def _plane_stack(truth, tex):
     frames, poses = [], []
     for tv_, pv_ in [(30, 0), (30, 90), (30, 180), (30, 270), (65, 45), (65, 135), (65, 225), (65, 315)]:
@@ -121,6 +100,20 @@ def _plane_stack(truth, tex):
         frames.append(cv2.GaussianBlur(g, (0, 0), 1.0))
         poses.append(solve_pose(det.corners, LAYOUT, K))
     return frames, poses
+
+
+def test_height_and_tilt_fit_recovers_the_sample_plane():
+    truth = SamplePlane(0.35, 0.004, -0.003)
+    frames, poses = _plane_stack(truth, noise_texture(5, cells=160, smooth=1.0))
+    fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8))
+    assert fit.plane.height_mm == pytest.approx(0.35, abs=0.05)
+    assert fit.residual < fit.residual_at_zero
+    # registering with the fitted plane puts a sample point where the truth puts it (≤ 0.5 px)
+    rv, tv = poses[5]
+    true_px, _ = cv2.projectPoints(np.array([[5.0, -4.0, truth.z(5.0, -4.0)]]), rv, tv, K, None)
+    pm = projection_map(rv, tv, K, None, size=2, pitch_mm=1.0, origin_mm=(5.0, -4.0), plane=fit.plane)
+    centre = pm.reshape(-1, 2).mean(axis=0)
+    assert np.linalg.norm(centre - true_px.reshape(2)) < 0.5
 
 
 def test_unconstrained_height_keeps_the_prior_and_still_fits_the_tilt():

@@ -93,10 +93,10 @@ def test_colour_matrix_and_delta_e():
 def test_stage_cache_keys_and_atomicity(tmp_path, monkeypatch):
     c = StageCache(tmp_path / "work")
     # another btfscan version computes its own results
-    import btfscan
+    from btfscan.process import _cache
 
     k0 = c.key("scan", {"reduce": 4})
-    monkeypatch.setattr(btfscan, "__version__", "0.0.0-other")
+    monkeypatch.setattr(_cache, "__version__", "0.0.0-other")
     assert c.key("scan", {"reduce": 4}) != k0
     monkeypatch.undo()
     assert c.key("scan", {"reduce": 4}) == k0

@@ -35,23 +35,12 @@ def _tilt_rotation(tilt_deg) -> np.ndarray:
     return ry @ rx
 
 
-def _truth_rows(cap, ds, cols: dict, frames: np.ndarray) -> np.ndarray:
-    """Row of truth/frames.csv of every image of the slice set (by slice name and frame index)."""
-    order = sorted(cap.rig.slices, key=cap.rig.canonical_index)
-    names = [order[i].name for i in ds.slice_index]
-    key = {(s, int(f)): i for i, (s, f) in enumerate(zip(cols["slice"], cols["frame"]))}
-    try:
-        return np.array([key[(n, int(f))] for n, f in zip(names, frames)])
-    except KeyError as exc:
-        raise BtfscanError(f"{cap.root}/truth/frames.csv: no row for slice/frame {exc}") from None
-
-
-def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> dict:
-    """Metrics of a processed slice set against the capture's truth (see :data:`TARGETS`)."""
+def _with_truth(capture_dir: str | os.PathLike, slices_path: str | os.PathLike):
+    """The capture, its truth (meta, columns), the slice set and its zarr group, and the row of
+    truth/frames.csv of every image of the slice set (by slice name and frame index)."""
     import zarr
 
     from btfscan.io import load_capture, load_truth, open_imageset
-    from btfscan.process._register import SamplePlane, projection_map
 
     cap = load_capture(capture_dir)
     if cap.truth is None:
@@ -60,10 +49,24 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
     ds = open_imageset(slices_path, kind="slices")
     g = zarr.open_group(str(ds.path), mode="r")
     frames = np.asarray(g["frame_index"][...])
+    order = sorted(cap.rig.slices, key=cap.rig.canonical_index)
+    names = [order[i].name for i in ds.slice_index]
+    key = {(s, int(f)): i for i, (s, f) in enumerate(zip(cols["slice"], cols["frame"]))}
+    try:
+        rows = np.array([key[(n, int(f))] for n, f in zip(names, frames)])
+    except KeyError as exc:
+        raise BtfscanError(f"{cap.root}/truth/frames.csv: no row for slice/frame {exc}") from None
+    return cap, meta, cols, ds, g, frames, rows
+
+
+def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> dict:
+    """Metrics of a processed slice set against the capture's truth (see :data:`TARGETS`)."""
+    from btfscan.process._register import SamplePlane, projection_map
+
+    cap, meta, cols, ds, g, frames, rows = _with_truth(capture_dir, slices_path)
     meas = np.asarray(g["measured_directions"][...])
     kscale = np.asarray(g["exposure_factor"][...])
     prov = ds.provenance
-    rows = _truth_rows(cap, ds, cols, frames)
     d_tv = meas[:, 2] - cols["theta_v"][rows]
     d_pv = circular_difference(meas[:, 3], cols["phi_v"][rows])
     d_ti = meas[:, 0] - cols["theta_i"][rows]
@@ -238,18 +241,9 @@ def model_images(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
     over each texel's area (``supersample``² points), what an ideal sensor of the crop's pitch
     integrates. All (H, W, 3) float64.
     """
-    import zarr
-
-    from btfscan.io import load_capture, load_truth, open_imageset
     from btfscan.materials import get_material
 
-    cap = load_capture(capture_dir)
-    if cap.truth is None:
-        raise BtfscanError(f"{cap.root}: no truth/ folder (only simulated captures can be checked)")
-    meta, cols = load_truth(cap)
-    ds = open_imageset(slices_path, kind="slices")
-    frames = np.asarray(zarr.open_group(str(ds.path), mode="r")["frame_index"][...])
-    rows = _truth_rows(cap, ds, cols, frames)
+    cap, meta, cols, ds, _, _, rows = _with_truth(capture_dir, slices_path)
     if images is None:
         images = [int(np.flatnonzero((ds.slice_index == sl) & (np.abs(ds.directions[:, 3]) < 1e-6))[0])
                   for sl in np.unique(ds.slice_index)]

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from btfscan import __version__
+
 
 def _default(o: Any):
     if isinstance(o, np.ndarray):
@@ -60,8 +62,6 @@ class StageCache:
 
     @staticmethod
     def key(stage: str, inputs: dict) -> str:
-        from btfscan import __version__
-
         # a stage's result from another btfscan version is not reused: the code may have changed
         blob = json.dumps({"stage": stage, "btfscan": __version__, **inputs}, sort_keys=True, default=_default)
         return f"{stage}-{hashlib.sha256(blob.encode()).hexdigest()[:24]}"

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import dataclasses
+import sys
 
-from btfscan.process._pipeline import ProcessSettings
+from btfscan.process._pipeline import WARP_INTERPOLATION, ProcessSettings
 
 
 def register(subparsers) -> None:
@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
     p.add_argument("--dtype", default=d.dtype, choices=("float16", "float32"))
-    p.add_argument("--warp", default=d.warp_interpolation, choices=("linear", "cubic", "lanczos"),
+    p.add_argument("--warp", default=d.warp_interpolation, choices=tuple(WARP_INTERPOLATION),
                    help="interpolation of the raw frame at the registered texels (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)

@@ -75,6 +75,10 @@ from btfscan.process._register import (
 )
 
 
+#: ``ProcessSettings.warp_interpolation`` names and their OpenCV flags
+WARP_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+
+
 @dataclass(frozen=True)
 class ProcessSettings:
     """Every setting of the pipeline (all part of the stage cache keys)."""
@@ -106,8 +110,8 @@ class ProcessSettings:
     dtype: str = "float16"
 
     def __post_init__(self):
-        if self.warp_interpolation not in ("linear", "cubic", "lanczos"):
-            raise BtfscanError(f"warp_interpolation must be 'linear', 'cubic' or 'lanczos', "
+        if self.warp_interpolation not in WARP_INTERPOLATION:
+            raise BtfscanError(f"warp_interpolation must be one of {', '.join(WARP_INTERPOLATION)}, "
                                f"got {self.warp_interpolation!r}")
 
     def to_dict(self) -> dict:
@@ -119,9 +123,6 @@ class ProcessSettings:
         """The settings one stage depends on (its part of the cache key)."""
         d = self.to_dict()
         return {k: d[k] for k in d if any(k.startswith(n) for n in prefix_or_names)}
-
-
-_WARP_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
 
 
 def search_window(settings: ProcessSettings, n_frames: int) -> int:
@@ -495,7 +496,7 @@ def process_capture(
             raw = imgs[i]
             lin = linearize(raw, rig.camera.response)
             pm = projection_map(rvec, tvec, cam.K, cam.dist, size=n_px, pitch_mm=pitch, plane=plane)
-            crop = warp(lin, pm, interpolation=_WARP_INTERPOLATION[settings.warp_interpolation])
+            crop = warp(lin, pm, interpolation=WARP_INTERPOLATION[settings.warp_interpolation])
             np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
             tv, pv = view_angles(rvec, tvec, plane)
             C = camera_centre(rvec, tvec)

@@ -110,7 +110,6 @@ class SliceTruth:
     n_frames: int = 0  # frames recorded: at least seconds × fps, and at least one full turn
 
 
-
 @dataclass
 class Scene:
     settings: GantrySettings
