@@ -314,3 +314,27 @@ def test_polynomial_atan2_of_the_fast_kernel():
         err = np.angle(np.exp(1j * (got - np.arctan2(y, x))))  # modulo 2π (±π are the same)
         assert np.abs(err).max() < 2e-5
     assert _atan2(0.0, 0.0) == 0.0
+
+
+def test_supersampled_texels_are_the_mean_over_their_area(tmp_path):
+    from btfscan.io import open_imageset
+    from btfscan.materials import write_reference
+
+    mat = get_material("fabric38")
+    d = np.array([[30.0, 90.0, 30.0, 0.0], [65.0, 135.0, 65.0, 315.0]])
+    fine = mat.evaluate(d, size=(12, 18), pitch_mm=0.05)
+    area = mat.evaluate(d, size=(4, 6), pitch_mm=0.15, supersample=3)
+    assert area.shape == (2, 4, 6, 3) and area.dtype == np.float32
+    np.testing.assert_allclose(area, fine.reshape(2, 4, 3, 6, 3, 3).mean(axis=(2, 4)), rtol=1e-5, atol=1e-7)
+    # fine texture: the area mean differs from the centre value, and is smoother
+    centre = mat.evaluate(d, size=(4, 6), pitch_mm=0.15)
+    assert np.abs(area - centre).max() > 1e-3
+    with pytest.raises(BtfscanError, match="supersample"):
+        mat.evaluate(d, size=4, supersample=0)
+    # the dense reference with the same texels
+    ref = open_imageset(write_reference(mat, tmp_path / "r.zarr", size=5, pitch_mm=0.2, supersample=3,
+                                        progress=False), kind="btf")
+    assert ref.provenance["texel"] == "area mean of 3x3 points"
+    for k in (0, 1000, 6560):
+        want = mat.evaluate(ref.directions[k][None], size=5, pitch_mm=0.2, supersample=3)[0]
+        np.testing.assert_allclose(np.asarray(ref.image(k), np.float32), want, rtol=2e-3, atol=1e-4)

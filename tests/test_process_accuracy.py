@@ -25,7 +25,7 @@ def processed(tmp_path_factory):
     cap = root / "cap"
     # 60 frames a turn (6° per frame) at 480×270: every selection rule applies, quickly
     simulate("fabric38", cap, settings=GantrySettings(seconds_per_slice=4, fps=15, resolution=(480, 270),
-                                                      truth_size=0, seed=5, workers=2), progress=False)
+                                                      truth_size=8, seed=5, workers=2), progress=False)
     out = process_capture(cap, root / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4,
                                                                          plane_fit_size=48), progress=False)
     return cap, out
@@ -67,3 +67,53 @@ def test_error_budget_is_zero_for_the_rig_model_and_sees_the_camera(processed, t
     assert ideal["camera"] < 0.003 and ideal["noise"] < 0.003 and ideal["blur_sigma_px_median"] == 0.0
     assert ideal["geometry"] == pytest.approx(real["geometry"], rel=1e-6)
     assert ideal["total"] > 0.5 * ideal["geometry"]  # the rig's geometry stays, camera or not
+
+
+def test_area_resample_is_the_mean_over_each_reference_texel(tmp_path):
+    from btfscan.io import write_imageset
+    from btfscan.process._accuracy import _area_resample
+
+    rng = np.random.default_rng(0)
+    img = rng.random((2, 30, 30, 3)).astype(np.float32)
+    d = np.zeros((2, 4))
+    ds = write_imageset(tmp_path / "s.zarr", img, d, kind="btf", sampling="custom", pixel_pitch_mm=0.1,
+                        dtype="float32")
+    from btfscan.io import open_imageset
+
+    ds = open_imageset(ds)
+    out = _area_resample(ds, 5, 0.6)  # 6×6 pixels per texel
+    np.testing.assert_allclose(out, img.reshape(2, 5, 6, 5, 6, 3).mean(axis=(2, 4)), rtol=1e-5)
+    out = _area_resample(ds, 4, 0.5)  # the centre 20×20 pixels, 5×5 per texel
+    np.testing.assert_allclose(out, img[:, 5:25, 5:25].reshape(2, 4, 5, 4, 5, 3).mean(axis=(2, 4)), rtol=1e-5)
+    with pytest.raises(Exception, match="whole crop pixels"):
+        _area_resample(ds, 4, 0.525)  # 21 pixels: the window starts mid-pixel
+    with pytest.raises(Exception, match="larger than the processed crop"):
+        _area_resample(ds, 4, 1.0)
+
+
+def test_end_to_end_compares_both_reconstructions_with_the_reference(processed, tmp_path):
+    from btfscan.io import open_imageset, write_imageset
+    from btfscan.materials import get_material
+    from btfscan.process._accuracy import end_to_end
+
+    cap, out = processed
+    r = end_to_end(cap, out, tmp_path / "area")
+    p = end_to_end(cap, out, tmp_path / "point", texels="point")
+    for x in (r, p):
+        assert np.isfinite(x["psnr_process_db"]) and np.isfinite(x["psnr_sparse_db"])
+        assert x["psnr_gap_db"] == pytest.approx(x["psnr_sparse_db"] - x["psnr_process_db"])
+    assert r["texels"] == "area" and p["texels"] == "point"
+    ref = open_imageset(tmp_path / "area" / "reference-area.zarr", kind="btf")
+    assert ref.provenance["texel"].startswith("area mean of 8x8")  # 2.8-mm texels: capped at 8² points
+    # the slice set replaced by the material itself at the processed directions (a perfect camera
+    # without the rig's geometry) scores better against the same reference; the sparse side is the same
+    ds = open_imageset(out, kind="slices")
+    ideal = get_material("fabric38").evaluate(ds.directions, size=ds.width, pitch_mm=ds.pixel_pitch_mm)
+    path = write_imageset(tmp_path / "ideal.zarr", ideal, ds.directions, kind="slices", sampling="slices",
+                          slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=ds.pixel_pitch_mm,
+                          dtype="float32")
+    i = end_to_end(cap, path, tmp_path / "ideal")
+    assert i["psnr_sparse_db"] == pytest.approx(r["psnr_sparse_db"], abs=1e-6)
+    assert i["psnr_process_db"] > r["psnr_process_db"] + 0.3, (i, r)
+    with pytest.raises(Exception, match="texels"):
+        end_to_end(cap, out, tmp_path / "x", texels="pixels")

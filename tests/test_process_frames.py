@@ -142,3 +142,40 @@ def test_unreadable_and_truncated_videos(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(BtfscanError, match=r"cut.avi: .*(truncated|unreadable)"):
         scan_video(cut, progress=False)
+
+
+def test_grid_window_is_centred_on_the_target_azimuth():
+    from btfscan.process._frames import grid_window
+
+    rot = RotationModel(3.0, 0.4)
+    for phi in (15.0, 100.1, 359.0):
+        f, w = grid_window(rot, phi, 1.6, n_frames=920)
+        c = float(rot.frame_of(phi, n_frames=920))
+        assert len(f) in (7, 8) and np.all(np.abs(f - c) < 4)  # ±1.6° = ±4 frames, hat weights
+        np.testing.assert_allclose(w, 1 - np.abs(f - c) / 4)
+        assert np.sum(w * f) / np.sum(w) == pytest.approx(c, abs=1e-9)  # mean azimuth = target
+    # one frame's half-width: linear interpolation between the two bracketing frames
+    f, w = grid_window(rot, 3.0 + 0.4 * 10.25, 0.4, n_frames=920)
+    assert f.tolist() == [10, 11] and np.allclose(w, [0.75, 0.25])
+    # a narrower window than a frame still interpolates (short videos)
+    f, w = grid_window(RotationModel(0.0, 6.0), 9.0, 1.6, n_frames=60)
+    assert f.tolist() == [1, 2] and np.allclose(w, [0.5, 0.5])
+
+
+def test_grid_window_wraps_into_the_second_pass_and_skips_unusable_frames():
+    from btfscan.process._frames import grid_window
+
+    rot = RotationModel(0.0, 0.4)  # 900 frames a turn, the video runs a little longer
+    f, w = grid_window(rot, 0.2, 1.6, n_frames=910)  # at the start only half the window exists
+    assert f.min() > 890 and len(f) == 8 and np.sum(w * f) / np.sum(w) == pytest.approx(900.5)
+    ok = np.ones(910, bool)
+    ok[902] = False
+    f2, w2 = grid_window(rot, 0.2, 1.6, n_frames=910, usable=ok)
+    # the unusable frame's azimuth is taken from the first turn instead (frame 2 = frame 902 − 900)
+    assert 902 not in f2.tolist() and 2 in f2.tolist() and len(f2) == 8
+    # a video of exactly one turn: the window at its start azimuth joins both ends
+    f4, w4 = grid_window(rot, 0.2, 1.6, n_frames=900)
+    assert sorted(f4.tolist()) == [0, 1, 2, 3, 4, 897, 898, 899]
+    # a ccw/cw sign does not change the window's centre
+    f3, _ = grid_window(RotationModel(10.0, -0.4), 5.0, 0.8, n_frames=900)
+    assert f3.tolist() == [11, 12, 13, 14]

@@ -170,3 +170,31 @@ def test_cubic_warp_keeps_detail_that_bilinear_blurs():
     assert ProcessSettings().warp_interpolation == "cubic"
     with pytest.raises(BtfscanError, match="warp_interpolation"):
         ProcessSettings(warp_interpolation="nearest")
+    with pytest.raises(BtfscanError, match="--grid-average"):
+        ProcessSettings(grid_average_deg=-1.0)
+
+
+def test_projection_map_lattice_matches_the_exact_projection():
+    K = np.array([[3200.0, 0, 646], [0, 3200.0, 356], [0, 0, 1]])
+    dist = np.array([-0.2, 0.3, 0.001, -0.0008, 0.0])
+    plane = SamplePlane(0.3, 0.01, -0.02)
+    for tv, pv in ((0.0, 0.0), (30.0, 37.0), (65.0, 140.0), (75.0, 300.0)):
+        rv, t = look_at_pose(tv, pv, 250.0, roll_deg=3.0)
+        exact = projection_map(rv, t, K, dist, size=300, pitch_mm=0.0747, plane=plane, exact=True)
+        fast = projection_map(rv, t, K, dist, size=300, pitch_mm=0.0747, plane=plane)
+        assert fast.shape == exact.shape == (300, 300, 2) and fast.dtype == np.float32
+        assert np.abs(fast - exact).max() < 1e-3
+    # any smooth map (here the LED's irradiance over the crop) from its lattice
+    from btfscan.process._photometric import led_irradiance
+    from btfscan.process._register import from_lattice, lattice_nodes, texel_grid_mm
+
+    x, y = texel_grid_mm(300, 0.0747)
+    e = led_irradiance(np.stack([x, y, np.full_like(x, -0.2)], -1), np.array([0.0, 226.6, 105.6]), beam_deg=20.0)
+    r = lattice_nodes(300)
+    assert r[0] == 0 and r[-1] == 299 and np.all(np.diff(r) <= 10)
+    np.testing.assert_allclose(from_lattice(e[np.ix_(r, r)], r, r, (300, 300)), e, rtol=1e-6)
+    assert lattice_nodes(12).tolist() == list(range(12))
+    # small maps are projected exactly
+    small = projection_map(rv, t, K, dist, size=(12, 20), pitch_mm=0.5, plane=plane)
+    np.testing.assert_array_equal(small, projection_map(rv, t, K, dist, size=(12, 20), pitch_mm=0.5, plane=plane,
+                                                        exact=True))

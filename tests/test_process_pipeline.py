@@ -268,3 +268,37 @@ def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkey
     assert not out.exists()
     with pytest.raises(BtfscanError, match="interrupted write"):
         open_imageset(out)
+
+
+def test_grid_images_are_the_hat_weighted_mean_of_the_frames_around_their_azimuth(capture, tmp_path, monkeypatch):
+    import dataclasses
+
+    from btfscan.process._frames import RotationModel
+
+    root, _ = capture
+    orig = _pipeline._FrameRegistrar.__call__
+
+    def numbered(self, raw, rvec, tvec, spec, label, **kw):  # every frame's crop holds its index
+        crop, *rest = orig(self, raw, rvec, tvec, spec, label, **kw)
+        return (np.full_like(crop, float(label.rsplit(" ", 1)[1])), *rest)
+
+    monkeypatch.setattr(_pipeline._FrameRegistrar, "__call__", numbered)
+    # ±12° at 6° per frame: hat weights over the 3–4 frames within 2 frames of each grid azimuth
+    out = process_capture(root, tmp_path / "s.zarr", progress=False,
+                          settings=dataclasses.replace(SETTINGS, grid_average_deg=12.0, colour=False, dtype="float32"))
+    ds = open_imageset(out, kind="slices")
+    start = 0.0  # the synthetic rig's start azimuth
+    checked = 0
+    for sl, spec in enumerate(ds.slices):
+        rot = RotationModel(**ds.provenance["rotation"][spec.name])
+        m = np.flatnonzero(ds.slice_index == sl)
+        d = ds.directions[m]
+        grid = m[np.abs(((d[:, 3] - start + 7.5) % 15) - 7.5) < 1e-9]
+        assert len(grid) == 24
+        for k in grid:
+            c = float(rot.frame_of(ds.directions[k, 3], n_frames=FRAMES))
+            if 2 < c < FRAMES - 3:  # the window does not wrap: the mean frame index is the grid's frame
+                # (the per-slice stage keeps float16: a relative precision of 5e-4)
+                assert float(ds.images[k].mean()) == pytest.approx(c, rel=1e-3)
+                checked += 1
+    assert checked > 150

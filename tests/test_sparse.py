@@ -158,3 +158,19 @@ def test_sparse_bad_inputs(tmp_path, capsys):
     assert "UTIA 81×81" in capsys.readouterr().err
     assert main(["sparse", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "s.zarr")]) == 2
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_sparse_supersample_averages_texel_areas(tmp_path):
+    from btfscan.materials import get_material
+
+    mat = get_material("fabric38")
+    ds = open_imageset(sparse_slices(mat, tmp_path / "s.zarr", size=4, pitch_mm=0.2, supersample=2, progress=False),
+                       kind="slices")
+    np.testing.assert_allclose(ds.images[...], mat.evaluate(ds.directions, size=4, pitch_mm=0.2, supersample=2),
+                               rtol=1e-6)
+    btf = write_imageset(tmp_path / "b.zarr", np.zeros((6561, 2, 2, 3), np.float32), btf_directions(), kind="btf",
+                         sampling="utia81")
+    with pytest.raises(BtfscanError, match="material sources only"):
+        sparse_slices(btf, tmp_path / "t.zarr", supersample=2, progress=False)
+    with pytest.raises(BtfscanError, match="supersample"):
+        sparse_slices(mat, tmp_path / "u.zarr", size=4, supersample=0, progress=False)

@@ -58,6 +58,12 @@ class Fields:
     extra: dict = field(default_factory=dict)
 
 
+def texel_means(images: NDArray, s: int) -> NDArray[np.float32]:
+    """Mean over each s×s block of the (..., H·s, W·s, C) ``images``: (..., H, W, C) float32."""
+    *lead, hs, ws, c = images.shape
+    return images.reshape(*lead, hs // s, s, ws // s, s, c).mean(axis=(-4, -2), dtype=np.float64).astype(np.float32)
+
+
 class Material:
     """A procedural micro-geometry material (see the module docstring).
 
@@ -195,10 +201,20 @@ class Material:
         return ndimage.map_coordinates(self.height_mm, [cj, ci], order=1, mode="grid-wrap").astype(np.float32)
 
     def evaluate(self, directions: ArrayLike, *, size: int | Sequence[int], pitch_mm: float = DEFAULT_PITCH_MM,
-                 origin_mm: Sequence[float] = (0.0, 0.0)) -> NDArray[np.float32]:
+                 origin_mm: Sequence[float] = (0.0, 0.0), supersample: int = 1) -> NDArray[np.float32]:
         """Images (M, H, W, 3) float32 for directional light and view (M, 4) rows
-        θi, φi, θv, φv in degrees (SPEC §2, §6)."""
+        θi, φi, θv, φv in degrees (SPEC §2, §6): the value at each texel centre, or with
+        ``supersample`` s > 1 the mean of s×s points spread over the texel (its area average, as
+        a sensor of that pitch or a downsampled finer measurement records it)."""
         from btfscan.geometry import angles_to_vectors
+
+        s = int(supersample)
+        if s < 1:
+            raise BtfscanError(f"supersample must be >= 1, got {supersample}")
+        if s > 1:
+            H, W = _size(size)
+            fine = self.evaluate(directions, size=(H * s, W * s), pitch_mm=pitch_mm / s, origin_mm=origin_mm)
+            return texel_means(fine, s)
 
         d = np.asarray(directions, np.float64)
         if d.ndim == 1 and d.shape == (4,):

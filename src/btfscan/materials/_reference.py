@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from btfscan._errors import BtfscanError
 from btfscan.geometry import angles_to_vectors, btf_directions, utia81
 from btfscan.materials import _kernels as K
 from btfscan.materials._library import get_material
-from btfscan.materials._model import DEFAULT_PITCH_MM, Material, _size
+from btfscan.materials._model import DEFAULT_PITCH_MM, Material, _size, texel_means
 
 
 _BAND_TEXELS = 256 * 256  # larger patches are computed in bands of rows ...
@@ -27,10 +28,15 @@ def write_reference(
     pitch_mm: float = DEFAULT_PITCH_MM,
     origin_mm: Sequence[float] = (0.0, 0.0),
     seed: int = 0,
+    supersample: int = 1,
     progress: bool = True,
 ) -> Path:
     """Write the dense BTF (kind ``btf``, sampling ``utia81``, float16) of an
     H×W texel patch centred on ``origin_mm`` (SPEC §2, §6).
+
+    Texels are the material at their centres, or with ``supersample`` s > 1 the mean of s×s
+    points over each texel's area (a finer reference downsampled to this pitch, as the paper's
+    UTIA references are to the rig's 340 DPI; SPEC §7).
 
     Images are computed one view at a time (81 lights per view, the store's
     chunking), so memory stays at a few view blocks whatever the patch size.
@@ -42,7 +48,10 @@ def write_reference(
     dirs = btf_directions()
     s = utia81()
     vecs = angles_to_vectors(s[:, 0], s[:, 1])
-    X, Y = mat.texel_centres((H, W), pitch_mm, origin_mm)
+    ss = int(supersample)
+    if ss < 1:
+        raise BtfscanError(f"supersample must be >= 1, got {supersample}")
+    X, Y = mat.texel_centres((H * ss, W * ss), pitch_mm / ss, origin_mm)
     prov = {
         "source": "material",
         "material": mat.name,
@@ -50,11 +59,14 @@ def write_reference(
         "origin_mm": [float(origin_mm[0]), float(origin_mm[1])],
         "period_mm": list(mat.period_mm),
         "generator": "btfscan.materials.write_reference",
+        "texel": "centre" if ss == 1 else f"area mean of {ss}x{ss} points",
     }
     # bounded memory: one view (81 images = one store chunk along N) at a time, in
     # bands of rows (multiples of the store's 64-row chunks) for large patches
-    band = H if H * W <= _BAND_TEXELS else max(_BAND_ROWS, (_BAND_TEXELS // W) // _BAND_ROWS * _BAND_ROWS)
-    buf = np.empty((81, min(band, H), W, 3), np.float32)
+    band = H if H * W * ss * ss <= _BAND_TEXELS else max(_BAND_ROWS, (_BAND_TEXELS // W) // _BAND_ROWS * _BAND_ROWS)
+    if ss > 1 and band * W * ss * ss > 4 * _BAND_TEXELS:  # keep the fine band's memory bounded
+        band = max(1, (4 * _BAND_TEXELS) // (W * ss * ss))
+    buf = np.empty((81, min(band, H) * ss, W * ss, 3), np.float32)
     L = np.ascontiguousarray(vecs)
     with create_imageset(out_path, directions=dirs, height=H, width=W, kind="btf", sampling="utia81",
                          dtype="float16", pixel_pitch_mm=pitch_mm, provenance=prov) as w:
@@ -62,9 +74,12 @@ def write_reference(
             for vi in range(81):
                 for r0 in range(0, H, band):
                     r1 = min(H, r0 + band)
-                    out = buf if r1 - r0 == buf.shape[1] else np.empty((81, r1 - r0, W, 3), np.float32)
-                    G, Hg = mat._view_attributes(vecs[vi], X, Y[r0:r1])
+                    out = buf if (r1 - r0) * ss == buf.shape[1] else np.empty((81, (r1 - r0) * ss, W * ss, 3),
+                                                                               np.float32)
+                    G, Hg = mat._view_attributes(vecs[vi], X, Y[r0 * ss:r1 * ss])
                     K.shade_lights(G, Hg, L, np.ascontiguousarray(vecs[vi]), mat._prm, out)
+                    if ss > 1:
+                        out = texel_means(out, ss)
                     if r0 == 0 and r1 == H:
                         w.write(vi * 81, out)
                     else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -127,17 +128,18 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
 
 
 _HEADER = ["| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
-           "θi RMS ° (rig) | PSNR gap dB (sparse − process) | process s |", "|---|---|---|---|---|---|---|---|---|---|"]
-_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 1.5 | ≤ 90 (full size) |"
+           "θi RMS ° (rig) | PSNR gap dB, area texels (sparse vs process) | gap dB, point texels | process s |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 1.5 | – | ≤ 90 (full size) |"
 
 
 def format_row(name: str, r: dict) -> str:
+    gap = (f"{r['psnr_gap_db']:.2f} ({r['psnr_sparse_db']:.1f} vs {r['psnr_process_db']:.1f})"
+           if "psnr_gap_db" in r else "–")
+    point = f"{r['psnr_gap_db_point']:.2f}" if "psnr_gap_db_point" in r else "–"
     return (f"| {name} | {r['theta_v_rms_deg']:.3f} | {r['phi_v_rms_deg']:.3f} | {r['corner_rms_px']:.2f} | "
             f"{r['height_error_mm']:.3f} | {r['exposure_residual_pct']:.2f} | {r['delta_e2000_mean']:.2f} | "
-            f"{r['theta_i_rms_deg']:.2f} | "
-            + (f"{r['psnr_gap_db']:.2f} ({r['psnr_sparse_db']:.1f} vs {r['psnr_process_db']:.1f})" if "psnr_gap_db" in r
-               else "–")
-            + f" | {r['stage_times_s'].get('total', float('nan')):.1f} |")
+            f"{r['theta_i_rms_deg']:.2f} | {gap} | {point} | {r['stage_times_s'].get('total', float('nan')):.1f} |")
 
 
 def format_table(results: dict[str, dict], *, command: str) -> str:
@@ -168,52 +170,94 @@ def write_docs_table(docs: str | os.PathLike, name: str, result: dict, *, comman
 
 
 def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, work_dir: str | os.PathLike, *,
-               method: str = "additive", progress: bool = False) -> dict:
+               method: str = "additive", texels: str = "area", progress: bool = False) -> dict:
     """PSNR of the BTF reconstructed from ``process(simulate(M))`` and from ``sparse(M)``, both
-    against the capture's dense reference ``truth/reference.zarr`` (issue 4: within 1.5 dB).
+    against M's reference BTF at the capture's reference size (issue 4: within 1.5 dB).
 
-    The processed slice set is sampled (bicubically, at the reference's texel centres) onto the
-    reference's texel grid first, so both reconstructions share grid and pitch with it.
+    ``texels="area"`` (default): every texel of the reference and of the sparse path is the mean
+    over its area (about one point per crop pixel, at most 8×8 per texel; written into ``work_dir``), and the
+    processed images are area-averaged onto the same grid: what a finer measurement downsampled
+    to the reference's pitch records (the paper's references are downsampled to the rig's 340 DPI).
+    ``texels="point"``: the capture's own ``truth/reference.zarr`` and the sparse path are the
+    material at the texel centres, and the processed images are sampled bicubically there; this
+    also counts texture detail finer than the camera resolves (0.40 camera pixels per crop pixel
+    across the tilt at θv = 65° for the simulator's camera), which no camera on this rig records.
     """
     import tomllib
 
     from btfscan.evaluate import evaluate
     from btfscan.io import load_capture, open_imageset, write_imageset
+    from btfscan.materials import write_reference
     from btfscan.reconstruct import reconstruct
     from btfscan.simulate import sparse_slices
 
+    if texels not in ("area", "point"):
+        raise BtfscanError(f"texels must be 'area' or 'point', got {texels!r}")
     cap = load_capture(capture_dir)
     if cap.truth is None or not (cap.truth / "reference.zarr").exists():
         raise BtfscanError(f"{cap.root}: no truth/reference.zarr to compare with")
     with open(cap.truth / "truth.toml", "rb") as fh:
         meta = tomllib.load(fh)
-    ref = open_imageset(cap.truth / "reference.zarr", kind="btf")
+    ref_path = cap.truth / "reference.zarr"
+    ref = open_imageset(ref_path, kind="btf")
     n, pitch = ref.width, ref.pixel_pitch_mm
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     ds = open_imageset(slices_path, kind="slices")
-    c = (np.arange(n) + 0.5 - n / 2) * pitch  # reference texel centres (mm)
-    u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
-    v = c / ds.pixel_pitch_mm + ds.height / 2 - 0.5  # row r at y = −c_r (row 0 at max y)
-    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
-    # bicubic: the reference and the sparse path are point samples at these centres; bilinear
-    # interpolation would low-pass the processed path alone (variance 1/6 crop px² per axis)
-    imgs = np.stack([cv2.remap(np.asarray(ds.image(k), np.float32), mx, my, cv2.INTER_CUBIC)
-                     for k in range(ds.n_images)])
+    material, seed = meta["material"], int(meta.get("material_seed", 0))
+    ss = 1
+    if texels == "area":
+        ss = min(8, max(1, int(round(pitch / ds.pixel_pitch_mm))))  # ≈ one point per crop pixel, ≤ 8²
+        ref_path = work / "reference-area.zarr"
+        if not ref_path.exists():  # the same for every slice set of this capture
+            tmp = work / "reference-area.partial.zarr"
+            shutil.rmtree(tmp, ignore_errors=True)
+            write_reference(material, tmp, size=n, pitch_mm=pitch, seed=seed, supersample=ss, progress=progress)
+            tmp.rename(ref_path)
+        imgs = _area_resample(ds, n, pitch)
+    else:
+        c = (np.arange(n) + 0.5 - n / 2) * pitch  # reference texel centres (mm)
+        u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
+        v = c / ds.pixel_pitch_mm + ds.height / 2 - 0.5  # row r at y = −c_r (row 0 at max y)
+        mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+        # bicubic: the point reference and sparse path are point samples at these centres; bilinear
+        # interpolation would low-pass the processed path alone (variance 1/6 crop px² per axis)
+        imgs = np.stack([cv2.remap(np.asarray(ds.image(k), np.float32), mx, my, cv2.INTER_CUBIC)
+                         for k in range(ds.n_images)])
     imgs = np.clip(imgs, 0.0, None)
     small = write_imageset(work / "processed-small.zarr", imgs, ds.directions, kind="slices", sampling="slices",
                            slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32")
     alpha = ds.slices[0].arm_offset
-    sp = sparse_slices(meta["material"], work / "sparse.zarr", size=n, arm_offset=alpha, pitch_mm=pitch,
-                       seed=int(meta.get("material_seed", 0)), progress=progress)
+    sp = sparse_slices(material, work / "sparse.zarr", size=n, arm_offset=alpha, pitch_mm=pitch, seed=seed,
+                       supersample=ss, progress=progress)
     out = {}
     for name, src in (("process", small), ("sparse", sp)):
         btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress)
-        r = evaluate(cap.truth / "reference.zarr", btf, progress=progress)
+        r = evaluate(ref_path, btf, progress=progress)
         out[f"psnr_{name}_db"] = float(r["psnr_db"])
     out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
     out["method"] = method
+    out["texels"] = texels
     return out
+
+
+def _area_resample(ds, n: int, pitch: float) -> np.ndarray:
+    """The slice set's images averaged over the area of each of the n² texels of pitch ``pitch``
+    centred on the crop: (N, n, n, 3) float32."""
+    extent = n * pitch
+    crop_extent = ds.width * ds.pixel_pitch_mm
+    if extent > crop_extent * (1 + 1e-6):
+        raise BtfscanError(f"the reference ({extent:.2f} mm) is larger than the processed crop ({crop_extent:.2f} mm)")
+    px = extent / ds.pixel_pitch_mm  # crop pixels covered by the reference
+    lo = (ds.width - px) / 2
+    # the covered window as an affine map onto n² texels; INTER_AREA averages each texel's footprint
+    # (an exact box filter when the window is whole pixels, as for the simulator's crop)
+    i0, i1 = int(round(lo)), int(round(lo + px))
+    if abs(i0 - lo) > 1e-3 or abs(i1 - (lo + px)) > 1e-3:
+        raise BtfscanError(f"the reference grid ({n}² × {pitch:g} mm) does not cover whole crop pixels "
+                           f"({px:.3f} of {ds.pixel_pitch_mm:g} mm)")
+    return np.stack([cv2.resize(np.asarray(ds.image(k), np.float32)[i0:i1, i0:i1], (n, n), interpolation=cv2.INTER_AREA)
+                     for k in range(ds.n_images)])
 
 
 def _rig_view(mat, size: int, pitch: float, R_t: np.ndarray, depth: float, cam: np.ndarray,
@@ -233,8 +277,8 @@ def model_images(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
                  images: list[int] | None = None, *, supersample: int = 4):
     """The material model for images of a processed slice set of a simulated capture.
 
-    Yields ``(k, P, directional, rig, rig_area)`` per image ``k`` (default: the φv = 0° grid image
-    of every slice): the processed crop P, and the model at the crop's texel centres, once for
+    Yields ``(k, P, directional, rig, rig_area)`` per image ``k`` (default: the image nearest
+    φv = 0° of every slice): the processed crop P, and the model at the crop's texel centres, once for
     the image's labelled directions (as the reference BTF and the sparse path see it) and once
     with every texel's own light and view vector from the truth's LED and camera positions and
     sample plane (what an ideal camera on this rig sees); ``rig_area`` is the latter averaged
@@ -245,8 +289,12 @@ def model_images(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
 
     cap, meta, cols, ds, _, _, rows = _with_truth(capture_dir, slices_path)
     if images is None:
-        images = [int(np.flatnonzero((ds.slice_index == sl) & (np.abs(ds.directions[:, 3]) < 1e-6))[0])
-                  for sl in np.unique(ds.slice_index)]
+        # the image nearest φv = 0° of each slice (a grid image: on the grid unless the frames
+        # around it could not all be measured)
+        images = []
+        for sl in np.unique(ds.slice_index):
+            m = np.flatnonzero(ds.slice_index == sl)
+            images.append(int(m[np.argmin(np.abs(circular_difference(ds.directions[m, 3], 0.0)))]))
     mat = get_material(meta["material"], seed=int(meta.get("material_seed", 0)))
     n, pitch = ds.width, ds.pixel_pitch_mm
     R_t = _tilt_rotation(meta.get("sample_tilt_deg", [0.0, 0.0]))

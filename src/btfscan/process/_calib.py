@@ -111,3 +111,8 @@ class Undistorter:
                 f"{self.camera.width}×{self.camera.height}"
             )
         return cv2.remap(image, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def region(self, image: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """The undistorted frame's pixels [y0:y1, x0:x1] only (``__call__(image)[y0:y1, x0:x1]``)."""
+        return cv2.remap(image, self.map1[y0:y1, x0:x1], self.map2[y0:y1, x0:x1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)

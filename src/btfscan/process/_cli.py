@@ -23,6 +23,10 @@ def register(subparsers) -> None:
     p.add_argument("--no-plane-fit", action="store_true", help="skip the height/tilt fit (sample on the border plane)")
     p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid)")
     p.add_argument("--no-colour", action="store_true", help="skip the colour matrix (identity)")
+    p.add_argument("--grid-average", type=float, default=d.grid_average_deg, metavar="DEG",
+                   help="each grid image is the hat-weighted mean of the registered frames within ± DEG of its "
+                        "azimuth (default %(default)s°: the paper's ±4 frames); 0: the sharpest frame alone, "
+                        "resampled")
     p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default: the paper's 4 at 900 frames a turn, scaled to the video length)")
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
@@ -56,7 +60,8 @@ def _run(args: argparse.Namespace) -> int:
 
     s = dataclasses.replace(ProcessSettings(), fit_plane=not args.no_plane_fit, resample=not args.no_resample,
                             colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
-                            dtype=args.dtype, warp_interpolation=args.warp)
+                            dtype=args.dtype, warp_interpolation=args.warp,
+                            grid_average_deg=args.grid_average)
     path = process_capture(args.capture, args.out, report=args.report, settings=s, progress=not args.no_progress)
     from btfscan.io import open_imageset
 
@@ -76,7 +81,9 @@ def _accuracy(args: argparse.Namespace) -> int:
     if args.end_to_end:
         from btfscan.process._accuracy import end_to_end
 
-        r.update(end_to_end(args.capture, args.slices, args.end_to_end))
+        r.update(end_to_end(args.capture, args.slices, args.end_to_end, texels="area"))
+        point = end_to_end(args.capture, args.slices, Path(args.end_to_end) / "point", texels="point")
+        r.update({f"{k}_point": v for k, v in point.items() if k.startswith("psnr")})
     if args.budget:
         from btfscan.process._accuracy import error_budget
 

@@ -12,6 +12,7 @@ decoded at all).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -333,8 +334,97 @@ def select_frames(
     return FrameSelection(np.asarray(chosen, np.int64), roles, np.asarray(targets), warnings)
 
 
+def grid_window(
+    rotation: RotationModel, phi: float, half_width_deg: float, *, n_frames: int,
+    usable: NDArray[np.bool_] | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Frames around the moment the camera passes azimuth ``phi`` and their hat weights
+    ``1 − |Δφ| / half_width_deg`` (the weighted mean azimuth is ``phi`` when the whole window
+    lies in the video): the linear interpolation between the two bracketing frames for a
+    half-width of one frame (the least used: a shorter video's frames are further apart), an
+    average over more frames (less noise) for wider ones.
+
+    The video covers about one turn: the window is taken from the pass with the most frames in
+    it, and completed from the other pass where the video's start or end cuts it (a window at
+    the start azimuth lies partly at the end of the video); frames not ``usable`` are left out.
+
+    >>> f, w = grid_window(RotationModel(0.0, 0.4), 15.0, 0.8, n_frames=900)
+    >>> f.tolist(), np.round(w, 3).tolist()
+    ([36, 37, 38, 39], [0.25, 0.75, 0.75, 0.25])
+    """
+    h = max(half_width_deg / abs(rotation.deg_per_frame), 1.0)
+    c0 = float(rotation.frame_of(phi, n_frames=n_frames))
+    passes = []
+    for c in (c0, c0 - rotation.frames_per_turn, c0 + rotation.frames_per_turn):
+        f = np.arange(int(np.floor(c - h)) + 1, int(np.ceil(c + h)))
+        f = f[(f >= 0) & (f < n_frames)]
+        if usable is not None:
+            f = f[usable[f]]
+        d = f - c
+        keep = 1.0 - np.abs(d) / h > 1e-9
+        passes.append((f[keep], d[keep]))
+    passes.sort(key=lambda p: -p[0].size)
+    frames, offsets = list(passes[0][0]), list(passes[0][1])
+    for f, d in passes[1:]:  # offsets the main pass lacks (half a frame from any it has)
+        for fi, di in zip(f, d):
+            if not offsets or np.min(np.abs(np.asarray(offsets) - di)) > 0.5:
+                frames.append(fi)
+                offsets.append(di)
+    order = np.argsort(offsets)
+    d = np.asarray(offsets, np.float64)[order]
+    return np.asarray(frames, np.int64)[order], 1.0 - np.abs(d) / h
+
+
 # --------------------------------------------------------------------------------------------
 # full-resolution decode of chosen frames
+
+
+def iter_frames(
+    path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None
+) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+    """Yield ``(index, uint8 (H, W, 3) RGB)`` for the given frame indices at full resolution, in
+    file order, one frame in memory at a time. For intra-only codecs (M-JPEG) only the wanted
+    packets are decoded. Raises :class:`BtfscanError` naming the frames that could not be read."""
+    wanted = set(int(k) for k in np.asarray(frames, dtype=np.int64).ravel())
+    if not wanted:
+        return
+    last = max(wanted)
+    container = _open(path)
+    st = container.streams.video[0]
+    intra = st.codec_context.name in _INTRA_CODECS
+    seen: set[int] = set()
+    bar = tqdm(total=len(wanted), desc=f"decode {label or Path(path).name}", unit="frame",
+               disable=None if progress else True, leave=False)
+    idx = 0
+    try:
+        source = container.demux(st) if intra else container.decode(st)
+        while idx <= last:
+            try:
+                item = next(source)
+            except StopIteration:
+                break
+            except Exception as exc:
+                raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
+            if intra and item.size == 0:
+                continue
+            if idx in wanted:
+                try:
+                    decoded = st.codec_context.decode(item) if intra else [item]
+                    for fr in decoded:
+                        arr = fr.to_ndarray(format="rgb24")
+                except Exception as exc:
+                    raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
+                if decoded:
+                    seen.add(idx)
+                    bar.update(1)
+                    yield idx, arr
+            idx += 1
+    finally:
+        bar.close()
+        container.close()
+    missing = sorted(wanted - seen)
+    if missing:
+        raise BtfscanError(f"{path}: frames {missing[:5]} could not be decoded (the video has {idx} frames)")
 
 
 def decode_frames(
@@ -345,43 +435,7 @@ def decode_frames(
     For intra-only codecs (M-JPEG) only the wanted packets are decoded.
     """
     want = np.asarray(frames, dtype=np.int64)
-    wanted = set(int(k) for k in want)
-    if not wanted:
+    if want.size == 0:
         return np.zeros((0, 0, 0, 3), np.uint8)
-    last = max(wanted)
-    container = _open(path)
-    st = container.streams.video[0]
-    intra = st.codec_context.name in _INTRA_CODECS
-    got: dict[int, np.ndarray] = {}
-    bar = tqdm(total=len(wanted), desc=f"decode {label or Path(path).name}", unit="frame",
-               disable=None if progress else True, leave=False)
-    idx = 0
-    try:
-        if intra:
-            for packet in container.demux(st):
-                if packet.size == 0:
-                    continue
-                if idx in wanted:
-                    for fr in st.codec_context.decode(packet):
-                        got[idx] = fr.to_ndarray(format="rgb24")
-                        bar.update(1)
-                idx += 1
-                if idx > last:
-                    break
-        else:
-            for fr in container.decode(st):
-                if idx in wanted:
-                    got[idx] = fr.to_ndarray(format="rgb24")
-                    bar.update(1)
-                idx += 1
-                if idx > last:
-                    break
-    except Exception as exc:
-        raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
-    finally:
-        bar.close()
-        container.close()
-    missing = sorted(wanted - set(got))
-    if missing:
-        raise BtfscanError(f"{path}: frames {missing[:5]} could not be decoded (the video has {idx} frames)")
+    got = dict(iter_frames(path, want, progress=progress, label=label))
     return np.stack([got[int(k)] for k in want])

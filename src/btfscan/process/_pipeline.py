@@ -16,6 +16,7 @@ Stages (each cached in ``<out>.work/`` by a hash of its inputs and settings):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -47,7 +48,10 @@ from btfscan.process._frames import (
     VideoInfo,
     decode_frames,
     fit_rotation,
+    grid_window,
+    iter_frames,
     scan_video,
+    usable_frames,
     select_frames,
     video_info,
 )
@@ -68,6 +72,8 @@ from btfscan.process._register import (
     camera_centre,
     detect_border,
     fit_sample_plane,
+    from_lattice,
+    lattice_nodes,
     projection_map,
     solve_pose,
     texel_grid_mm,
@@ -102,6 +108,10 @@ class ProcessSettings:
     black_per_point_brdf: bool = True
     black_beam_model: bool = True  # divide by the LED's modelled irradiance before interpolating
     resample: bool = True
+    # > 0: each grid image is the hat-weighted mean (half-width in degrees of azimuth: 1.6° is the
+    # paper's ±4-frame search window) of the registered frames around its azimuth, instead of the
+    # sharpest frame resampled: wood01 end to end 1.75 -> 1.49 dB (docs/processing.md)
+    grid_average_deg: float = 1.6
     # interpolation of the raw frame at the registered texels: bicubic keeps the frame's resolution
     # (bilinear at random sub-pixel offsets is a low-pass of variance 1/6 px² per axis, which cost
     # 0.3 dB of per-image PSNR against the truth; see docs/processing.md, accuracy)
@@ -110,6 +120,8 @@ class ProcessSettings:
     dtype: str = "float16"
 
     def __post_init__(self):
+        if not self.grid_average_deg >= 0:
+            raise BtfscanError(f"grid_average_deg (--grid-average) must be >= 0 degrees, got {self.grid_average_deg}")
         if self.warp_interpolation not in WARP_INTERPOLATION:
             raise BtfscanError(f"warp_interpolation must be one of {', '.join(WARP_INTERPOLATION)}, "
                                f"got {self.warp_interpolation!r}")
@@ -135,7 +147,7 @@ def search_window(settings: ProcessSettings, n_frames: int) -> int:
 
 _SELECT_KEYS = ("step_deg", "window", "n_bright", "specular_offset_deg", "dark", "saturated", "rotation_rounds")
 _PLANE_KEYS = ("fit_plane", "plane_")
-_SLICE_KEYS = ("black_", "resample", "warp_")
+_SLICE_KEYS = ("black_", "resample", "warp_", "grid_", "dark", "saturated")
 
 
 def _layout(board) -> BoardLayout:
@@ -243,32 +255,59 @@ class FrameGeometry:
     phi_v_board: float
 
 
+def _rotated_pose(rvec, tvec, dphi_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pose of a camera moved by ``dphi_deg`` of arm azimuth about the board's z axis."""
+    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64))
+    a = np.radians(dphi_deg)
+    Rz = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])  # Rz(−Δφ)
+    rv, _ = cv2.Rodrigues(R @ Rz)
+    return rv.ravel(), np.asarray(tvec, np.float64)
+
+
+def _frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None) -> FrameGeometry | str:
+    """Border, pose and camera azimuth of frame ``k`` (or the reason it failed). ``predict(frame)``,
+    the azimuth expected from the arm's rotation, settles an ambiguous orientation dot. ``near``:
+    (rvec, tvec, Δφ) of a measured frame Δφ of azimuth away, whose corners moved by the rotation
+    seed a faster search (the full search runs if they miss)."""
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    det = None
+    if near is not None:  # undistort and search only the border's neighbourhood
+        rv, tv = _rotated_pose(*near)
+        hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
+        hint = hint.reshape(4, 2)
+        pad = 24
+        x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
+        x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
+        if x1 <= und.camera.width and y1 <= und.camera.height:
+            roi = und.region(gray, x0, y0, x1, y1)
+            try:
+                d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
+                det = dataclasses.replace(d, corners=d.corners + [x0, y0])
+            except BtfscanError:
+                det = None
+    try:
+        if det is None:
+            det = detect_border(und(gray), layout, cam.K, label=f"{label} frame {k}",
+                                allow_ambiguous=predict is not None)
+    except BtfscanError as exc:
+        return str(exc)
+    options = [det.corners] if det.alternative is None else [det.corners, det.alternative]
+    poses = []
+    for corners in options:
+        rvec, tvec = solve_pose(corners, layout, cam.K)
+        C = camera_centre(rvec, tvec)
+        poses.append((corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)))
+    if len(poses) > 1:
+        expected = float(predict(int(k)))
+        poses.sort(key=lambda p: abs(float(circular_difference(p[3], expected))))
+    corners, rvec, tvec, phi = poses[0]
+    return FrameGeometry(int(k), corners, rvec, tvec, phi)
+
+
 def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None) -> dict[int, FrameGeometry | str]:
-    """Border, pose and camera azimuth of each frame (or the reason it failed). ``predict(frame)``,
-    the azimuth expected from the arm's rotation, settles an ambiguous orientation dot."""
-    out: dict[int, FrameGeometry | str] = {}
-    if len(frames) == 0:
-        return out
-    imgs = decode_frames(path, frames, progress=progress, label=label)
-    for k, img in zip(frames, imgs):
-        g = und(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
-        try:
-            det = detect_border(g, layout, cam.K, label=f"{label} frame {k}", allow_ambiguous=predict is not None)
-        except BtfscanError as exc:
-            out[int(k)] = str(exc)
-            continue
-        options = [det.corners] if det.alternative is None else [det.corners, det.alternative]
-        poses = []
-        for corners in options:
-            rvec, tvec = solve_pose(corners, layout, cam.K)
-            C = camera_centre(rvec, tvec)
-            poses.append((corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)))
-        if len(poses) > 1:
-            expected = float(predict(int(k)))
-            poses.sort(key=lambda p: abs(float(circular_difference(p[3], expected))))
-        corners, rvec, tvec, phi = poses[0]
-        out[int(k)] = FrameGeometry(int(k), corners, rvec, tvec, phi)
-    return out
+    """:func:`_frame_geometry` of each of ``frames`` of the video at ``path``."""
+    return {int(k): _frame_geometry(img, int(k), cam, und, layout, label, predict)
+            for k, img in iter_frames(path, frames, progress=progress, label=label)}
 
 
 def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: ProcessSettings, label: str):
@@ -336,6 +375,109 @@ def _select_slice(capture, entry, path, scan: FrameScan, cam, und, layout, setti
     if need:
         raise BtfscanError(f"{label}: could not measure frames {need} consistently")
     return sel, rot, geo
+
+
+class _FrameRegistrar:
+    """Registration and compensation of single frames onto the sample plane (SPEC §4 steps 3–6):
+    the crop at the texel grid, the frame's directions, the black-reference compensation
+    (paper Eq. 1–2) and the chart readings."""
+
+    def __init__(self, rig, chart, black, cam: CameraModel, plane: SamplePlane, settings: ProcessSettings):
+        self.rig, self.black, self.cam, self.plane, self.settings = rig, black, cam, plane, settings
+        board = rig.board
+        self.n_px, self.pitch = board.crop_px, board.crop_pitch_mm
+        self.x_mm, self.y_mm = texel_grid_mm(self.n_px, self.pitch)
+        self.centres = centres = chart.patch_centers_mm(rig.chart)
+        half_chart = np.array([(chart.cols * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2,
+                               (chart.rows * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2])
+        cc = np.asarray(rig.chart.center_mm)
+        dot = np.asarray(board.dot_center_mm)
+        rdot = board.dot_diameter_mm / 2
+        excl = [(cc[0] - half_chart[0], cc[1] - half_chart[1], cc[0] + half_chart[0], cc[1] + half_chart[1]),
+                (dot[0] - rdot, dot[1] - rdot, dot[0] + rdot, dot[1] + rdot)]
+        self.bpts = black_ring_points(board.border_outer_mm, board.black_outer_mm, exclude=excl, margin_mm=0.8,
+                                      step_mm=1.0)
+        # chart sampling: 4×4 points within the inner 50% of each patch
+        off = (np.arange(4) - 1.5) / 4 * 0.5 * rig.chart.patch_mm
+        ox, oy = np.meshgrid(off, off)
+        self.patch_pts = (centres[:, None, :] + np.column_stack([ox.ravel(), oy.ravel()])[None]).reshape(-1, 2)
+        self.centres_3d = np.column_stack([centres, np.zeros(len(centres))])
+        # K is smooth over the crop: computed on a lattice of texels and interpolated
+        self.lat_rows, self.lat_cols = lattice_nodes(self.n_px), lattice_nodes(self.n_px)
+        self.lat_x, self.lat_y = self.x_mm[np.ix_(self.lat_rows, self.lat_cols)], self.y_mm[np.ix_(self.lat_rows,
+                                                                                                    self.lat_cols)]
+        self.lat_3d = np.stack([self.lat_x, self.lat_y, plane.z(self.lat_x, self.lat_y)], axis=-1)
+
+    def __call__(self, raw: np.ndarray, rvec, tvec, spec: SliceSpec, label: str, *, chart: bool = True):
+        """(compensated crop (n, n, 3) float32, directions (θi, φi, θv, φv), chart readings (24, 3)
+        divided by cos θi (NaN where clipped; None unless ``chart``), exposure factor K at the crop
+        centre)."""
+        pm = projection_map(rvec, tvec, self.cam.K, self.cam.dist, size=self.n_px, pitch_mm=self.pitch,
+                            plane=self.plane)
+        # black reference points (board plane) and chart points
+        bp3 = np.column_stack([self.bpts, np.zeros(len(self.bpts))])
+        img_pts, _ = cv2.projectPoints(bp3, rvec, tvec, self.cam.K, self.cam.dist)
+        ip = img_pts.reshape(-1, 2).astype(np.float32)
+        ipc = None
+        if chart:
+            pp3 = np.column_stack([self.patch_pts, np.zeros(len(self.patch_pts))])
+            ipc, _ = cv2.projectPoints(pp3, rvec, tvec, self.cam.K, self.cam.dist)
+            ipc = ipc.reshape(-1, 2).astype(np.float32)
+        # linearise only the part of the frame that is read (with the interpolation's margin)
+        pts = [pm.reshape(-1, 2), ip] + ([ipc] if ipc is not None else [])
+        lo = np.min([p.min(axis=0) for p in pts], axis=0)
+        hi = np.max([p.max(axis=0) for p in pts], axis=0)
+        x0, y0 = (max(0, int(np.floor(v)) - 4) for v in lo)
+        x1, y1 = min(raw.shape[1], int(np.ceil(hi[0])) + 5), min(raw.shape[0], int(np.ceil(hi[1])) + 5)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            raise BtfscanError(f"{label}: the sample is not in the frame")
+        off = np.array([x0, y0], np.float32)
+        lin = linearize(raw[y0:y1, x0:x1], self.rig.camera.response)
+        crop = warp(lin, pm - off, interpolation=WARP_INTERPOLATION[self.settings.warp_interpolation])
+        np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
+        tv, pv = view_angles(rvec, tvec, self.plane)
+        C = camera_centre(rvec, tvec)
+        L = light_position(spec, pv, distance_mm=self.rig.gantry.light_distance_mm)
+        ti, pi = light_angles(L, self.plane)
+        meas = np.array([ti, pi, tv, pv])
+        ipl = ip - off
+        vals = cv2.remap(lin, ipl[:, 0:1], ipl[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=(np.nan, np.nan, np.nan)).reshape(-1, 3)
+        rawv = cv2.remap(raw, ip[:, 0:1], ip[:, 1:2], cv2.INTER_NEAREST).reshape(-1, 3)
+        okp = np.all(np.isfinite(vals), axis=1) & np.all(rawv < 250, axis=1)
+        if okp.sum() < 12:
+            raise BtfscanError(f"{label}: the black reference beyond the border is not visible "
+                               f"({int(okp.sum())} usable points)")
+        if self.settings.black_per_point_brdf:
+            d = point_directions(bp3[okp], C, L)
+            Bref = self.black.image_value(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
+        else:
+            Bref = self.black.image_value(ti, pi, tv, pv)
+        mb = mt = mc = None
+        if self.settings.black_beam_model:
+            beam = self.rig.gantry.led_beam_deg
+            mb = led_irradiance(bp3[okp], L, beam_deg=beam)
+            mt = led_irradiance(self.lat_3d, L, beam_deg=beam)
+            mc = led_irradiance(self.centres_3d, L, beam_deg=beam)
+        K_lat = compensation_factor(self.bpts[okp], vals[okp], Bref, self.lat_x, self.lat_y,
+                                    degree=self.settings.black_degree, label=label, model_black=mb, model_target=mt)
+        K = from_lattice(K_lat, self.lat_rows, self.lat_cols, (self.n_px, self.n_px))
+        crop *= K[..., None]
+        kscale = float(K[self.n_px // 2, self.n_px // 2])
+        if not chart:
+            return crop, meas, None, kscale
+        # chart readings, compensated and divided by cos θi at each patch
+        ipcl = ipc - off
+        cv_ = cv2.remap(lin, ipcl[:, 0:1], ipcl[:, 1:2], cv2.INTER_LINEAR).reshape(len(self.centres), -1, 3)
+        cr = cv2.remap(raw, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_NEAREST).reshape(len(self.centres), -1, 3)
+        ratio = np.asarray(compensation_factor(self.bpts[okp], vals[okp], Bref, self.centres[:, 0],
+                                               self.centres[:, 1], degree=self.settings.black_degree,
+                                               model_black=mb, model_target=mc), np.float64)
+        cos_t = L[2] / np.linalg.norm(L[None, :] - self.centres_3d, axis=1)
+        pv_ = cv_.mean(axis=1) * ratio[:, None] / cos_t[:, None]
+        sat = np.any(cr >= 250, axis=(1, 2)) | np.any(cr <= 2, axis=(1, 2))
+        pv_[sat] = np.nan
+        return crop, meas, pv_, kscale
 
 
 # --------------------------------------------------------------------------------------------
@@ -450,24 +592,8 @@ def process_capture(
     timer.add("plane", time.perf_counter() - t0)
 
     # ---- per slice: register, directions, compensate, resample
-    board = rig.board
-    n_px = board.crop_px
-    pitch = board.crop_pitch_mm
-    x_mm, y_mm = texel_grid_mm(n_px, pitch)
-    centres = chart.patch_centers_mm(rig.chart)
-    half_chart = np.array([(chart.cols * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2,
-                           (chart.rows * (rig.chart.patch_mm + rig.chart.gap_mm)) / 2])
-    cc = np.asarray(rig.chart.center_mm)
-    dot = np.asarray(board.dot_center_mm)
-    rdot = board.dot_diameter_mm / 2
-    excl = [(cc[0] - half_chart[0], cc[1] - half_chart[1], cc[0] + half_chart[0], cc[1] + half_chart[1]),
-            (dot[0] - rdot, dot[1] - rdot, dot[0] + rdot, dot[1] + rdot)]
-    bpts = black_ring_points(board.border_outer_mm, board.black_outer_mm, exclude=excl, margin_mm=0.8, step_mm=1.0)
-    # chart sampling: 4×4 points within the inner 50% of each patch
-    off = (np.arange(4) - 1.5) / 4 * 0.5 * rig.chart.patch_mm
-    ox, oy = np.meshgrid(off, off)
-    patch_pts = (centres[:, None, :] + np.column_stack([ox.ravel(), oy.ravel()])[None]).reshape(-1, 2)
-    R_s = sample_frame_rotation(plane)
+    register = _FrameRegistrar(rig, chart, black, cam, plane, settings)
+    n_px, pitch = register.n_px, register.pitch
 
     results = []
     for s in tqdm(per_slice, desc="slices: register+compensate", disable=None if progress else True):
@@ -485,76 +611,87 @@ def process_capture(
             timer.add("register+compensate", time.perf_counter() - t0)
             continue
         sel = s["sel"]
-        imgs = decode_frames(s["path"], sel.frames, progress=progress, label=entry.name)
         n = len(sel.frames)
         crops = np.empty((n, n_px, n_px, 3), np.float32)
         meas = np.empty((n, 4))
-        chart_vals = np.full((n, len(centres), 3), np.nan)
+        chart_vals = np.full((n, len(register.centres), 3), np.nan)
         kscale = np.empty(n)
-        for i in range(n):
-            rvec, tvec = s["geo"]["rvec"][i], s["geo"]["tvec"][i]
-            raw = imgs[i]
-            lin = linearize(raw, rig.camera.response)
-            pm = projection_map(rvec, tvec, cam.K, cam.dist, size=n_px, pitch_mm=pitch, plane=plane)
-            crop = warp(lin, pm, interpolation=WARP_INTERPOLATION[settings.warp_interpolation])
-            np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
-            tv, pv = view_angles(rvec, tvec, plane)
-            C = camera_centre(rvec, tvec)
-            L = light_position(spec, pv, distance_mm=rig.gantry.light_distance_mm)
-            ti, pi = light_angles(L, plane)
-            meas[i] = (ti, pi, tv, pv)
-            # black reference points (board plane)
-            bp3 = np.column_stack([bpts, np.zeros(len(bpts))])
-            img_pts, _ = cv2.projectPoints(bp3, rvec, tvec, cam.K, cam.dist)
-            ip = img_pts.reshape(-1, 2).astype(np.float32)
-            vals = cv2.remap(lin, ip[:, 0:1], ip[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                             borderValue=(np.nan, np.nan, np.nan)).reshape(-1, 3)
-            rawv = cv2.remap(raw, ip[:, 0:1], ip[:, 1:2], cv2.INTER_NEAREST).reshape(-1, 3)
-            okp = np.all(np.isfinite(vals), axis=1) & np.all(rawv < 250, axis=1)
-            if okp.sum() < 12:
-                raise BtfscanError(f"slice {entry.name} frame {int(sel.frames[i])}: the black reference beyond "
-                                   f"the border is not visible ({int(okp.sum())} usable points)")
-            if settings.black_per_point_brdf:
-                d = point_directions(bp3[okp], C, L)
-                Bref = black.image_value(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
-            else:
-                Bref = black.image_value(ti, pi, tv, pv)
-            mb = mt = mc = None
-            if settings.black_beam_model:
-                beam = rig.gantry.led_beam_deg
-                mb = led_irradiance(bp3[okp], L, beam_deg=beam)
-                mt = led_irradiance(np.stack([x_mm, y_mm, plane.z(x_mm, y_mm)], axis=-1), L, beam_deg=beam)
-                mc = led_irradiance(np.column_stack([centres, np.zeros(len(centres))]), L, beam_deg=beam)
-            K = compensation_factor(bpts[okp], vals[okp], Bref, x_mm, y_mm, degree=settings.black_degree,
-                                    label=f"slice {entry.name} frame {int(sel.frames[i])}",
-                                    model_black=mb, model_target=mt)
-            crops[i] = crop * K[..., None]
-            kscale[i] = float(K[n_px // 2, n_px // 2])
-            # chart readings, compensated and divided by cos θi at each patch
-            pp3 = np.column_stack([patch_pts, np.zeros(len(patch_pts))])
-            ipc, _ = cv2.projectPoints(pp3, rvec, tvec, cam.K, cam.dist)
-            ipc = ipc.reshape(-1, 2).astype(np.float32)
-            cv_ = cv2.remap(lin, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_LINEAR).reshape(len(centres), -1, 3)
-            cr = cv2.remap(raw, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_NEAREST).reshape(len(centres), -1, 3)
-            ratio = np.asarray(compensation_factor(bpts[okp], vals[okp], Bref, centres[:, 0], centres[:, 1],
-                                                   degree=settings.black_degree, model_black=mb,
-                                                   model_target=mc), np.float64)
-            cos_t = (L[2] - 0.0) / np.linalg.norm(L[None, :] - np.column_stack([centres, np.zeros(len(centres))]),
-                                                  axis=1)
-            pv_ = cv_.mean(axis=1) * ratio[:, None] / cos_t[:, None]
-            sat = np.any(cr >= 250, axis=(1, 2)) | np.any(cr <= 2, axis=(1, 2))
-            pv_[sat] = np.nan
-            chart_vals[i] = pv_
-        # resampling onto the uniform azimuth grid (grid frames only; others keep their azimuth)
-        order = np.argsort(meas[:, 3])
-        images = crops
+        grid = np.array([i for i, r in enumerate(sel.role) if r == "grid"])
+        start = rig.gantry.start_camera_azimuth_deg
+        targets = wrap_degrees(start + np.asarray(sel.target_azimuth)[grid])
+        averaging = settings.grid_average_deg > 0
+        members: dict[int, list[tuple[int, float]]] = {}
+        if averaging:
+            ok = usable_frames(s["scan"], dark=settings.dark, saturated=settings.saturated)
+            for j, t in enumerate(targets):
+                for f, w in zip(*grid_window(s["rot"], t, settings.grid_average_deg, n_frames=s["scan"].n_frames,
+                                             usable=ok)):
+                    members.setdefault(int(f), []).append((j, float(w)))
+        acc = np.zeros((len(grid), n_px, n_px, 3), np.float32) if averaging else None
+        wsum, tv_sum, dphi_sum = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid))
+        index: dict[int, list[int]] = {}  # a frame may be chosen twice (e.g. bright and specular)
+        for i, f in enumerate(sel.frames):
+            index.setdefault(int(f), []).append(i)
+        predict = (lambda k, _rot=s["rot"]: float(_rot.azimuth(k)))
+        tol = max(5.0, 3 * abs(s["rot"].deg_per_frame))
+        # the extra frames' poses are a stage of their own: a compensation setting does not re-detect them
+        wkey = cache.key("window", {"select": s["selkey"], "settings": settings.subset(("grid_", "dark", "saturated"))})
+        whit = cache.load(wkey) if averaging else None
+        window_pose: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+        if whit is not None:
+            wa = whit[0]
+            window_pose = {int(f): None for f in wa["failed"]}
+            window_pose.update({int(f): (r, t) for f, r, t in zip(wa["frames"], wa["rvec"], wa["tvec"])})
+        for k, img in iter_frames(s["path"], sorted(set(index) | set(members)), progress=progress, label=entry.name):
+            frame_label = f"slice {entry.name} frame {k}"
+            if k in index:  # a chosen frame: its failures were handled by the selection
+                i = index[k][0]
+                reg = register(img, s["geo"]["rvec"][i], s["geo"]["tvec"][i], spec, frame_label)
+                for i in index[k]:
+                    crops[i], meas[i], chart_vals[i], kscale[i] = reg
+            else:  # a neighbour only averaged into grid images: skipped where it cannot be measured
+                if k not in window_pose:
+                    gi = grid[members[k][0][0]]  # the chosen frame of the (first) window it is in
+                    near = (s["geo"]["rvec"][gi], s["geo"]["tvec"][gi],
+                            float(circular_difference(predict(k), predict(int(sel.frames[gi])))))
+                    geo = _frame_geometry(img, k, cam, und, layout, f"slice {entry.name}", predict, near=near)
+                    bad = isinstance(geo, str) or abs(float(circular_difference(geo.phi_v_board, predict(k)))) > tol
+                    window_pose[k] = None if bad else (geo.rvec, geo.tvec)
+                if window_pose[k] is None:
+                    continue
+                try:
+                    reg = register(img, *window_pose[k], spec, frame_label, chart=False)
+                except BtfscanError:
+                    continue
+            for j, w in members.get(k, ()):
+                acc[j] += w * reg[0]
+                wsum[j] += w
+                tv_sum[j] += w * reg[1][2]
+                dphi_sum[j] += w * float(circular_difference(predict(k), targets[j]))  # fitted rotation
+        if averaging and whit is None:
+            good = sorted(f for f, p in window_pose.items() if p is not None)
+            cache.save(wkey, {"frames": np.array(good, np.int64),
+                              "rvec": np.array([window_pose[f][0] for f in good]).reshape(-1, 3),
+                              "tvec": np.array([window_pose[f][1] for f in good]).reshape(-1, 3),
+                              "failed": np.array([f for f, p in window_pose.items() if p is None], np.int64)})
+        images = crops.copy()
         directions = meas.copy()
-        if settings.resample:
-            grid = np.array([i for i, r in enumerate(sel.role) if r == "grid"])
-            start = rig.gantry.start_camera_azimuth_deg
-            targets = wrap_degrees(start + np.asarray(sel.target_azimuth)[grid])
+        if averaging:
+            # each grid image: the hat-weighted mean of the frames around its azimuth, labelled with
+            # the grid azimuth unless frames left out of the window moved their mean azimuth (by the
+            # fitted rotation) by more than a tenth of a frame; the chosen frame stands for it where
+            # none was usable
+            for j, gi in enumerate(grid):
+                if wsum[j] > 0:
+                    images[gi] = acc[j] / wsum[j]
+                    shift = dphi_sum[j] / wsum[j]
+                    pv = float(targets[j] if abs(shift) <= 0.1 * abs(s["rot"].deg_per_frame)
+                               else wrap_degrees(targets[j] + shift))
+                    ti, pi = light_angles(light_position(spec, pv, distance_mm=rig.gantry.light_distance_mm), plane)
+                    directions[gi] = (ti, pi, tv_sum[j] / wsum[j], pv)
+        elif settings.resample:
+            # resampling onto the uniform azimuth grid (grid frames only; others keep their azimuth)
             res, lo, hi, w = resample_azimuth(crops, meas[:, 3], targets, max_gap_deg=3 * settings.step_deg)
-            images = crops.copy()
             images[grid] = res
             tv_i = (1 - w) * meas[lo, 2] + w * meas[hi, 2]
             for j, gi in enumerate(grid):

@@ -245,15 +245,21 @@ def detect_border(
     label: str = "frame",
     response: str | None = "srgb",
     allow_ambiguous: bool = False,
+    hint: NDArray | None = None,
 ) -> BorderDetection:
     """Find the border's outer corners in an undistorted 8-bit gray frame and orient them by the dot.
 
     ``response`` (the camera's tone curve) linearises the intensity profiles, so the sub-pixel
-    50 % crossings are unbiased for a blurred edge."""
-    quad = _coarse_quad(gray)
-    if quad is None:
-        raise BtfscanError(f"{label}: the white border could not be found (no bright quadrilateral)")
-    quad = _clockwise(quad)
+    50 % crossings are unbiased for a blurred edge. ``hint``: the oriented corners (4, 2) expected
+    to within a few pixels (a neighbouring frame's, moved by the arm's rotation): the coarse
+    search and the dot are skipped, and the corners keep the hint's order."""
+    if hint is not None:
+        quad = np.asarray(hint, np.float64)
+    else:
+        quad = _coarse_quad(gray)
+        if quad is None:
+            raise BtfscanError(f"{label}: the white border could not be found (no bright quadrilateral)")
+        quad = _clockwise(quad)
     side = np.min(np.hypot(*(np.roll(quad, -1, axis=0) - quad).T))
     if side < 20:
         raise BtfscanError(f"{label}: the white border could not be found (quadrilateral of {side:.0f} px)")
@@ -276,6 +282,10 @@ def detect_border(
     corners = np.array([_intersect(lines[i - 1], lines[i]) for i in range(4)])
     if not np.all(np.isfinite(corners)):
         raise BtfscanError(f"{label}: the border lines do not intersect in four corners")
+    if hint is not None:
+        if np.max(np.hypot(*(corners - quad).T)) > band:
+            raise BtfscanError(f"{label}: the border is not where the neighbouring frame predicts it")
+        return BorderDetection(corners, lines, 0, float("nan"), None)
     # orientation by the dot: try the four cyclic assignments
     obj = layout.outer_corners()[:, :2]
     scores = []
@@ -354,13 +364,59 @@ class SamplePlane:
         return asdict(self)
 
 
-def projection_map(rvec, tvec, K, dist, *, size, pitch_mm, origin_mm=(0.0, 0.0), plane=SamplePlane()):
-    """Raw-frame pixel coordinates (H, W, 2) float32 of each output texel on the sample plane."""
-    x, y = texel_grid_mm(size, pitch_mm, origin_mm)
-    pts = np.stack([x, y, plane.z(x, y)], axis=-1).reshape(-1, 3)
-    img, _ = cv2.projectPoints(pts, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), K,
+def _project(pts: NDArray, rvec, tvec, K, dist) -> NDArray:
+    img, _ = cv2.projectPoints(pts.reshape(-1, 3), np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), K,
                                None if dist is None else np.asarray(dist, np.float64))
-    return img.reshape(x.shape + (2,)).astype(np.float32)
+    return img.reshape(pts.shape[:-1] + (2,))
+
+
+#: Texel spacing of the lattice projected exactly by :func:`projection_map`; the map between its
+#: nodes is bicubic (the projection is smooth: under 1e-3 px from the exact map, see its test).
+PROJECTION_LATTICE = 10
+
+
+def projection_map(rvec, tvec, K, dist, *, size, pitch_mm, origin_mm=(0.0, 0.0), plane=SamplePlane(),
+                   exact: bool = False):
+    """Raw-frame pixel coordinates (H, W, 2) float32 of each output texel on the sample plane.
+
+    Large maps project a lattice of every :data:`PROJECTION_LATTICE`-th texel (and the last) and
+    interpolate it bicubically, 30× faster than projecting every texel; ``exact`` projects all."""
+    h, w = (size, size) if np.isscalar(size) else size
+    step = PROJECTION_LATTICE
+    if exact or min(h, w) < 4 * step:
+        x, y = texel_grid_mm(size, pitch_mm, origin_mm)
+        return _project(np.stack([x, y, plane.z(x, y)], axis=-1), rvec, tvec, K, dist).astype(np.float32)
+    rows, cols = lattice_nodes(h, step), lattice_nodes(w, step)
+    x = origin_mm[0] + (cols + 0.5 - w / 2) * pitch_mm
+    y = origin_mm[1] + (h / 2 - rows - 0.5) * pitch_mm
+    xx, yy = np.meshgrid(x, y)
+    node = _project(np.stack([xx, yy, plane.z(xx, yy)], axis=-1), rvec, tvec, K, dist)
+    return from_lattice(node, rows, cols, (h, w))
+
+
+def lattice_nodes(n: int, step: int = PROJECTION_LATTICE) -> NDArray[np.int64]:
+    """Every ``step``-th index of ``n`` and the last: the nodes of a smooth map's lattice (every
+    index for short axes)."""
+    if n < 4 * step:
+        return np.arange(n)
+    return np.unique(np.append(np.arange(0, n, step), n - 1))
+
+
+def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, int]) -> NDArray[np.float32]:
+    """A smooth map (H, W[, C]) float32 from its values (len(rows), len(cols)[, C]) at lattice
+    nodes, by bicubic spline interpolation."""
+    from scipy.interpolate import RectBivariateSpline
+
+    node = np.asarray(node, np.float64)
+    flat = node.reshape(node.shape[0], node.shape[1], -1)
+    out = np.empty(tuple(shape) + (flat.shape[2],), np.float32)
+    r_all, c_all = np.arange(shape[0]), np.arange(shape[1])
+    kx, ky = min(3, len(rows) - 1), min(3, len(cols) - 1)
+    if kx < 1 or ky < 1:  # a single row or column: the nodes are every texel
+        return node.astype(np.float32).reshape(tuple(shape) + node.shape[2:])
+    for j in range(flat.shape[2]):
+        out[..., j] = RectBivariateSpline(rows, cols, flat[..., j], kx=kx, ky=ky)(r_all, c_all)
+    return out.reshape(tuple(shape) + node.shape[2:])
 
 
 def warp(image: NDArray, pmap: NDArray, *, interpolation: int = cv2.INTER_LINEAR) -> NDArray:

@@ -194,6 +194,7 @@ def write_synthetic_capture(
     seed: int = 0,
     noise: float = 0.0,
     calib_views: int = 8,
+    texture_cells: int = 48,
 ):
     """Write a small capture folder in the documented format (docs/capture-format.md), rendered
     with :func:`render_board` (Lambertian sample, board, chart, point LED, auto exposure).
@@ -243,7 +244,7 @@ def write_synthetic_capture(
                          black_mm=rig.board.black_width_mm, dot_xy_mm=tuple(rig.board.dot_center_mm),
                          dot_radius_mm=rig.board.dot_diameter_mm / 2)
     plane = SamplePlane(depth_mm, tilt[0], tilt[1])
-    tex = noise_texture(seed + 1, cells=48, extent_mm=rig.board.sample_size_mm)
+    tex = noise_texture(seed + 1, cells=texture_cells, extent_mm=rig.board.sample_size_mm)
     g = rig.gantry
     truth = {"K": K, "dist": dist, "plane": plane, "slices": {}}
     for entry in rig.slices:

@@ -147,8 +147,9 @@ def btf_interpolation_map(directions: ArrayLike) -> sp.csr_matrix:
 
 
 class _MaterialSource:
-    def __init__(self, material: _Evaluable, size: int, pitch_mm: float, label: str):
+    def __init__(self, material: _Evaluable, size: int, pitch_mm: float, label: str, supersample: int = 1):
         self.material, self.size, self.pitch_mm, self.label = material, size, pitch_mm, label
+        self.supersample = int(supersample)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -168,7 +169,8 @@ class _MaterialSource:
 
         step = 30
         for s0 in tqdm(range(0, len(directions), step), desc="sparse", unit="slice", disable=None if progress else True):
-            img = self.material.evaluate(directions[s0 : s0 + step], size=self.size, pitch_mm=self.pitch_mm)
+            kw = {"supersample": self.supersample} if self.supersample > 1 else {}
+            img = self.material.evaluate(directions[s0 : s0 + step], size=self.size, pitch_mm=self.pitch_mm, **kw)
             writer.write(s0, np.asarray(img, dtype=np.float32))
 
 
@@ -227,16 +229,20 @@ class _BtfSource:
             writer.write_block(slice(r0, r1), slice(c0, c1), np.asarray(y, np.float32).reshape((len(directions),) + x.shape[1:]))
 
 
-def _open_source(source: Any, size: int | None, pitch_mm: float, seed: int):
+def _open_source(source: Any, size: int | None, pitch_mm: float, seed: int, supersample: int = 1):
     if hasattr(source, "evaluate"):
-        return _MaterialSource(source, int(size or DEFAULT_SIZE), pitch_mm, getattr(source, "name", repr(source)))
+        return _MaterialSource(source, int(size or DEFAULT_SIZE), pitch_mm, getattr(source, "name", repr(source)),
+                               supersample)
     if isinstance(source, (str, os.PathLike)):
         p = Path(source)
         if p.exists() or str(source).endswith(".zarr"):
+            if supersample > 1:
+                raise BtfscanError(f"{p}: supersample applies to material sources only (a dense BTF has fixed texels)")
             return _BtfSource(p, size)
         from btfscan.materials import get_material
 
-        return _MaterialSource(get_material(str(source), seed=seed), int(size or DEFAULT_SIZE), pitch_mm, str(source))
+        return _MaterialSource(get_material(str(source), seed=seed), int(size or DEFAULT_SIZE), pitch_mm, str(source),
+                               supersample)
     raise BtfscanError(f"sparse source must be a material name, a dense BTF store or a material object, got {source!r}")
 
 
@@ -258,8 +264,12 @@ def sparse_slices(
     seed: int = 0,
     progress: bool = True,
     dtype: str = "float32",
+    supersample: int = 1,
 ) -> Path:
     """Write the 240-image sparse slice set of ``source`` (SPEC §4 step 1) to ``out_path``.
+
+    ``supersample`` s > 1 (material sources): each texel is the mean of s×s points over its
+    area, like a reference written with the same ``supersample`` (``materials.write_reference``).
 
     ``source``: a material name (see ``btfscan materials``), a material object
     with ``evaluate``, or a path to a dense BTF store (kind "btf", sampling
@@ -270,7 +280,9 @@ def sparse_slices(
 
     if size is not None and int(size) < 1:
         raise BtfscanError(f"--size must be a positive number of texels, got {size}")
-    src = _open_source(source, size, pitch_mm, seed)
+    if int(supersample) < 1:
+        raise BtfscanError(f"supersample must be >= 1, got {supersample}")
+    src = _open_source(source, size, pitch_mm, seed, supersample)
     slices = rig_slices(arm_offset=float(arm_offset), elevations=tuple(float(e) for e in elevations))
     scan = np.arange(360.0)
     scan_dirs = np.concatenate([s.directions(scan) for s in slices])
