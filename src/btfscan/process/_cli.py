@@ -21,7 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("--report", default=None, metavar="DIR", help="write an HTML report into DIR")
     d = ProcessSettings()
     p.add_argument("--no-plane-fit", action="store_true", help="skip the height/tilt fit (sample on the border plane)")
-    p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid)")
+    p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid; the chosen frames, no averaging)")
     p.add_argument("--no-colour", action="store_true", help="skip the colour matrix (identity)")
     p.add_argument("--grid-average", type=float, default=d.grid_average_deg, metavar="DEG",
                    help="each grid image is the hat-weighted mean of the registered frames within ± DEG of its "

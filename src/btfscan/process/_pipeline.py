@@ -16,12 +16,9 @@ Stages (each cached in ``<out>.work/`` by a hash of its inputs and settings):
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
-import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +35,6 @@ from btfscan.process._directions import (
     light_angles,
     light_position,
     point_directions,
-    sample_frame_rotation,
     view_angles,
 )
 from btfscan.process._frames import (
@@ -59,9 +55,7 @@ from btfscan.process._photometric import (
     black_ring_points,
     compensation_factor,
     delta_e2000,
-    eval_surface,
     fit_colour_matrix,
-    fit_surface,
     led_irradiance,
     linearize,
     resample_azimuth,
@@ -110,7 +104,8 @@ class ProcessSettings:
     resample: bool = True
     # > 0: each grid image is the hat-weighted mean (half-width in degrees of azimuth: 1.6° is the
     # paper's ±4-frame search window) of the registered frames around its azimuth, instead of the
-    # sharpest frame resampled: wood01 end to end 1.75 -> 1.49 dB (docs/processing.md)
+    # sharpest frame resampled: wood01 end to end 1.80 -> 1.53 dB (docs/processing.md); it replaces
+    # the resampling, so it applies only with ``resample``
     grid_average_deg: float = 1.6
     # interpolation of the raw frame at the registered texels: bicubic keeps the frame's resolution
     # (bilinear at random sub-pixel offsets is a low-pass of variance 1/6 px² per axis, which cost
@@ -282,7 +277,7 @@ def _frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=Non
             roi = und.region(gray, x0, y0, x1, y1)
             try:
                 d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
-                det = dataclasses.replace(d, corners=d.corners + [x0, y0])
+                det = replace(d, corners=d.corners + [x0, y0])
             except BtfscanError:
                 det = None
     try:
@@ -402,6 +397,8 @@ class _FrameRegistrar:
         ox, oy = np.meshgrid(off, off)
         self.patch_pts = (centres[:, None, :] + np.column_stack([ox.ravel(), oy.ravel()])[None]).reshape(-1, 2)
         self.centres_3d = np.column_stack([centres, np.zeros(len(centres))])
+        self.bpts_3d = np.column_stack([self.bpts, np.zeros(len(self.bpts))])
+        self.patch_3d = np.column_stack([self.patch_pts, np.zeros(len(self.patch_pts))])
         # K is smooth over the crop: computed on a lattice of texels and interpolated
         self.lat_rows, self.lat_cols = lattice_nodes(self.n_px), lattice_nodes(self.n_px)
         self.lat_x, self.lat_y = self.x_mm[np.ix_(self.lat_rows, self.lat_cols)], self.y_mm[np.ix_(self.lat_rows,
@@ -415,13 +412,12 @@ class _FrameRegistrar:
         pm = projection_map(rvec, tvec, self.cam.K, self.cam.dist, size=self.n_px, pitch_mm=self.pitch,
                             plane=self.plane)
         # black reference points (board plane) and chart points
-        bp3 = np.column_stack([self.bpts, np.zeros(len(self.bpts))])
+        bp3 = self.bpts_3d
         img_pts, _ = cv2.projectPoints(bp3, rvec, tvec, self.cam.K, self.cam.dist)
         ip = img_pts.reshape(-1, 2).astype(np.float32)
         ipc = None
         if chart:
-            pp3 = np.column_stack([self.patch_pts, np.zeros(len(self.patch_pts))])
-            ipc, _ = cv2.projectPoints(pp3, rvec, tvec, self.cam.K, self.cam.dist)
+            ipc, _ = cv2.projectPoints(self.patch_3d, rvec, tvec, self.cam.K, self.cam.dist)
             ipc = ipc.reshape(-1, 2).astype(np.float32)
         # linearise only the part of the frame that is read (with the interpolation's margin)
         pts = [pm.reshape(-1, 2), ip] + ([ipc] if ipc is not None else [])
@@ -619,7 +615,7 @@ def process_capture(
         grid = np.array([i for i, r in enumerate(sel.role) if r == "grid"])
         start = rig.gantry.start_camera_azimuth_deg
         targets = wrap_degrees(start + np.asarray(sel.target_azimuth)[grid])
-        averaging = settings.grid_average_deg > 0
+        averaging = settings.resample and settings.grid_average_deg > 0  # --no-resample: measured azimuths
         members: dict[int, list[tuple[int, float]]] = {}
         if averaging:
             ok = usable_frames(s["scan"], dark=settings.dark, saturated=settings.saturated)
@@ -735,7 +731,6 @@ def process_capture(
 
     # ---- write
     t0 = time.perf_counter()
-    images_all = []
     dirs = np.concatenate([r["directions"] for r in results])
     sidx = np.concatenate([np.full(len(r["directions"]), r["index"]) for r in results])
     prov = {"capture": str(capture.root), "process_settings": sdict,
