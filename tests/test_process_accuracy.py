@@ -91,7 +91,7 @@ def test_area_resample_is_the_mean_over_each_reference_texel(tmp_path):
         _area_resample(ds, 4, 1.0)
 
 
-def test_end_to_end_compares_both_reconstructions_with_the_reference(processed, tmp_path):
+def test_end_to_end_compares_both_reconstructions_with_the_reference(processed, tmp_path, monkeypatch):
     from btfscan.io import open_imageset, write_imageset
     from btfscan.materials import get_material
     from btfscan.process._accuracy import end_to_end
@@ -117,3 +117,8 @@ def test_end_to_end_compares_both_reconstructions_with_the_reference(processed, 
     assert i["psnr_process_db"] > r["psnr_process_db"] + 0.3, (i, r)
     with pytest.raises(Exception, match="texels"):
         end_to_end(cap, out, tmp_path / "x", texels="pixels")
+    # a folder named like the material in the working directory is not taken for the material
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fabric38").mkdir()
+    again = end_to_end(cap, out, tmp_path / "again")
+    assert again["psnr_sparse_db"] == pytest.approx(r["psnr_sparse_db"], abs=1e-6)

@@ -144,6 +144,21 @@ def test_unreadable_and_truncated_videos(tmp_path):
         scan_video(cut, progress=False)
 
 
+def test_window_weights_are_flat_with_an_exact_mean_at_any_phase():
+    from btfscan.process._frames import window_weights
+
+    for h in (1.0, 1.3, 2.0, 4.0, 8.0):
+        for phase in (0.0, 0.13, 0.5, 0.77):
+            d = np.arange(-12, 13) + phase
+            w = window_weights(d, h)
+            assert np.all(w >= 0) and np.all(w[np.abs(d) >= h] == 0)
+            assert np.sum(w * d) / np.sum(w) == pytest.approx(0.0, abs=1e-12)
+            if h >= 1.5:  # the same total weight at every phase; the interior at full weight
+                assert np.sum(w) == pytest.approx(2 * (h - 1) / min(1.0, 2 * (h - 1)))
+                assert np.all(w[np.abs(d) <= h - 2] == 1.0)
+    np.testing.assert_allclose(window_weights([-0.25, 0.75], 1.0), [0.75, 0.25])  # linear interpolation
+
+
 def test_grid_window_is_centred_on_the_target_azimuth():
     from btfscan.process._frames import grid_window
 
@@ -151,8 +166,11 @@ def test_grid_window_is_centred_on_the_target_azimuth():
     for phi in (15.0, 100.1, 359.0):
         f, w = grid_window(rot, phi, 1.6, n_frames=920)
         c = float(rot.frame_of(phi, n_frames=920))
-        assert len(f) in (7, 8) and np.all(np.abs(f - c) < 4)  # ±1.6° = ±4 frames, hat weights
-        np.testing.assert_allclose(w, 1 - np.abs(f - c) / 4)
+        assert len(f) in (7, 8) and np.all(np.abs(f - c) < 4)  # ±1.6° = ±4 frames
+        # weights: the box of half-width 3 frames convolved with a one-frame hat (numerically)
+        x = np.linspace(-3, 3, 60001)
+        conv = [np.trapezoid(np.clip(1 - np.abs(d - x), 0, None), x) for d in f - c]
+        np.testing.assert_allclose(w, conv, atol=1e-6)
         assert np.sum(w * f) / np.sum(w) == pytest.approx(c, abs=1e-9)  # mean azimuth = target
     # one frame's half-width: linear interpolation between the two bracketing frames
     f, w = grid_window(rot, 3.0 + 0.4 * 10.25, 0.4, n_frames=920)

@@ -41,7 +41,7 @@ def processed(capture, tmp_path_factory):
     root, truth = capture
     out = tmp_path_factory.mktemp("out") / "slices.zarr"
     rep = out.parent / "report"
-    path = process_capture(root, out, report=rep, settings=SETTINGS, progress=False)
+    path = process_capture(root, out, report=rep, settings=SETTINGS, progress=False, workers=2)
     return path, rep, truth
 
 
@@ -103,6 +103,19 @@ def test_cache_resumes_and_reruns_only_what_changed(processed, capture, monkeypa
 
     process_capture(root, path, settings=dataclasses.replace(SETTINGS, black_degree=0), progress=False)
     assert not np.array_equal(open_imageset(path).images[...], before)
+
+
+def test_slices_processed_in_parallel_give_the_same_slice_set(capture, tmp_path):
+    root, _ = capture
+    one = process_capture(root, tmp_path / "one.zarr", settings=SETTINGS, progress=False, workers=1)
+    two = process_capture(root, tmp_path / "two.zarr", settings=SETTINGS, progress=False, workers=3)
+    a, b = open_imageset(one), open_imageset(two)
+    assert np.array_equal(a.images[...], b.images[...])
+    assert np.array_equal(a.directions, b.directions) and np.array_equal(a.slice_index, b.slice_index)
+    times = b.provenance["stage_times_s"]
+    assert {"scan", "select", "register+compensate"} <= set(times) and all(v >= 0 for v in times.values())
+    with pytest.raises(BtfscanError, match="workers must be >= 1"):
+        process_capture(root, tmp_path / "x.zarr", settings=SETTINGS, progress=False, workers=0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,7 +283,7 @@ def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkey
         open_imageset(out)
 
 
-def test_grid_images_are_the_hat_weighted_mean_of_the_frames_around_their_azimuth(capture, tmp_path, monkeypatch):
+def test_grid_images_are_the_weighted_mean_of_the_frames_around_their_azimuth(capture, tmp_path, monkeypatch):
     import dataclasses
 
     from btfscan.process._frames import RotationModel
@@ -283,7 +296,7 @@ def test_grid_images_are_the_hat_weighted_mean_of_the_frames_around_their_azimut
         return (np.full_like(crop, float(label.rsplit(" ", 1)[1])), *rest)
 
     monkeypatch.setattr(_pipeline._FrameRegistrar, "__call__", numbered)
-    # ±12° at 6° per frame: hat weights over the 3–4 frames within 2 frames of each grid azimuth
+    # ±12° at 6° per frame: the 3–4 frames within 2 frames of each grid azimuth
     out = process_capture(root, tmp_path / "s.zarr", progress=False,
                           settings=dataclasses.replace(SETTINGS, grid_average_deg=12.0, colour=False, dtype="float32"))
     ds = open_imageset(out, kind="slices")

@@ -187,7 +187,7 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
 
     from btfscan.evaluate import evaluate
     from btfscan.io import load_capture, open_imageset, write_imageset
-    from btfscan.materials import write_reference
+    from btfscan.materials import get_material, write_reference
     from btfscan.reconstruct import reconstruct
     from btfscan.simulate import sparse_slices
 
@@ -204,7 +204,10 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     ds = open_imageset(slices_path, kind="slices")
-    material, seed = meta["material"], int(meta.get("material_seed", 0))
+    seed = int(meta.get("material_seed", 0))
+    # the material object, not its name: a folder of that name in the working directory would
+    # otherwise be read as a dense BTF by sparse_slices
+    material = get_material(meta["material"], seed=seed)
     ss = 1
     if texels == "area":
         ss = min(8, max(1, int(round(pitch / ds.pixel_pitch_mm))))  # ≈ one point per crop pixel, ≤ 8²

@@ -24,15 +24,17 @@ def register(subparsers) -> None:
     p.add_argument("--no-resample", action="store_true", help="keep measured azimuths (no uniform grid; the chosen frames, no averaging)")
     p.add_argument("--no-colour", action="store_true", help="skip the colour matrix (identity)")
     p.add_argument("--grid-average", type=float, default=d.grid_average_deg, metavar="DEG",
-                   help="each grid image is the hat-weighted mean of the registered frames within ± DEG of its "
-                        "azimuth (default %(default)s°: the paper's ±4 frames); 0: the sharpest frame alone, "
-                        "resampled")
+                   help="each grid image is the mean of the registered frames within ± DEG of its azimuth "
+                        "(equal weights, tapered over the outermost frame; default %(default)s°, twice the "
+                        "paper's ±4 frames); 0: the paper's sharpest frame alone, resampled")
     p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default: the paper's 4 at 900 frames a turn, scaled to the video length)")
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
     p.add_argument("--dtype", default=d.dtype, choices=("float16", "float32"))
     p.add_argument("--warp", default=d.warp_interpolation, choices=tuple(WARP_INTERPOLATION),
                    help="interpolation of the raw frame at the registered texels (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="slices processed at once (threads; default: one per core, at most 8)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)
 
@@ -62,7 +64,8 @@ def _run(args: argparse.Namespace) -> int:
                             colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
                             dtype=args.dtype, warp_interpolation=args.warp,
                             grid_average_deg=args.grid_average)
-    path = process_capture(args.capture, args.out, report=args.report, settings=s, progress=not args.no_progress)
+    path = process_capture(args.capture, args.out, report=args.report, settings=s,
+                            progress=not args.no_progress, workers=args.workers)
     from btfscan.io import open_imageset
 
     for w in open_imageset(path).provenance.get("warnings", []):

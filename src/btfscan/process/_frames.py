@@ -338,11 +338,11 @@ def grid_window(
     rotation: RotationModel, phi: float, half_width_deg: float, *, n_frames: int,
     usable: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Frames around the moment the camera passes azimuth ``phi`` and their hat weights
-    ``1 − |Δφ| / half_width_deg`` (the weighted mean azimuth is ``phi`` when the whole window
-    lies in the video): the linear interpolation between the two bracketing frames for a
+    """Frames around the moment the camera passes azimuth ``phi`` and their weights (see
+    :func:`window_weights`): the linear interpolation between the two bracketing frames for a
     half-width of one frame (the least used: a shorter video's frames are further apart), an
-    average over more frames (less noise) for wider ones.
+    average over more frames (less noise) for wider ones; the weighted mean azimuth is ``phi``
+    when the whole window lies in the video.
 
     The video covers about one turn: the window is taken from the pass with the most frames in
     it, and completed from the other pass where the video's start or end cuts it (a window at
@@ -350,7 +350,7 @@ def grid_window(
 
     >>> f, w = grid_window(RotationModel(0.0, 0.4), 15.0, 0.8, n_frames=900)
     >>> f.tolist(), np.round(w, 3).tolist()
-    ([36, 37, 38, 39], [0.25, 0.75, 0.75, 0.25])
+    ([36, 37, 38, 39], [0.125, 0.875, 0.875, 0.125])
     """
     h = max(half_width_deg / abs(rotation.deg_per_frame), 1.0)
     c0 = float(rotation.frame_of(phi, n_frames=n_frames))
@@ -361,7 +361,7 @@ def grid_window(
         if usable is not None:
             f = f[usable[f]]
         d = f - c
-        keep = 1.0 - np.abs(d) / h > 1e-9
+        keep = window_weights(d, h) > 1e-9
         passes.append((f[keep], d[keep]))
     passes.sort(key=lambda p: -p[0].size)
     frames, offsets = list(passes[0][0]), list(passes[0][1])
@@ -372,7 +372,32 @@ def grid_window(
                 offsets.append(di)
     order = np.argsort(offsets)
     d = np.asarray(offsets, np.float64)[order]
-    return np.asarray(frames, np.int64)[order], 1.0 - np.abs(d) / h
+    return np.asarray(frames, np.int64)[order], window_weights(d, h)
+
+
+def window_weights(offset: ArrayLike, half_width: float) -> NDArray[np.float64]:
+    """Weights of frames ``offset`` frames from a window's centre, zero at ``half_width`` (≥ 1)
+    frames: a flat top of half-width ``half_width − 1`` smoothed by a one-frame hat (the box
+    convolved with the linear-interpolation kernel), so that at any phase of the frames the
+    weights have the same sum and their mean offset is exactly 0 — as many frames at equal
+    weight as the window holds (the least noise) without pulling the mean azimuth off the grid.
+    A half-width of one frame is the linear interpolation between the bracketing frames.
+
+    >>> window_weights([-1.5, -0.5, 0.5, 1.5], 2.0).tolist()
+    [0.125, 0.875, 0.875, 0.125]
+    >>> window_weights([-0.25, 0.75], 1.0).tolist()
+    [0.75, 0.25]
+    """
+    d = np.abs(np.asarray(offset, np.float64))
+    b = float(half_width) - 1.0
+    if b < 1e-9:
+        return np.clip(1.0 - d, 0.0, None)
+
+    def hat_cdf(t):  # the integral of the unit hat max(0, 1 − |x|) from −1 to t
+        t = np.clip(t, -1.0, 1.0)
+        return np.where(t < 0, 0.5 * (1.0 + t) ** 2, 1.0 - 0.5 * (1.0 - t) ** 2)
+
+    return (hat_cdf(d + b) - hat_cdf(d - b)) / min(1.0, 2.0 * b)
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -102,11 +103,12 @@ class ProcessSettings:
     black_per_point_brdf: bool = True
     black_beam_model: bool = True  # divide by the LED's modelled irradiance before interpolating
     resample: bool = True
-    # > 0: each grid image is the hat-weighted mean (half-width in degrees of azimuth: 1.6° is the
-    # paper's ±4-frame search window) of the registered frames around its azimuth, instead of the
-    # sharpest frame resampled: wood01 end to end 1.80 -> 1.53 dB (docs/processing.md); it replaces
-    # the resampling, so it applies only with ``resample``
-    grid_average_deg: float = 1.6
+    # > 0: each grid image is the flat-top weighted mean (``window_weights``; half-width in
+    # degrees of azimuth, 1.6° being the paper's ±4-frame search window) of the registered frames
+    # around its azimuth, instead of the sharpest frame resampled: wood01 end to end 1.80 dB
+    # (0) -> 1.53 (±1.6°, hat) -> 1.48 (±3.2°, flat top) (docs/processing.md); it replaces the
+    # resampling, so it applies only with ``resample``
+    grid_average_deg: float = 3.2
     # interpolation of the raw frame at the registered texels: bicubic keeps the frame's resolution
     # (bilinear at random sub-pixel offsets is a low-pass of variance 1/6 px² per axis, which cost
     # 0.3 dB of per-image PSNR against the truth; see docs/processing.md, accuracy)
@@ -157,6 +159,56 @@ class _Timer:
 
     def add(self, name: str, dt: float) -> None:
         self.times[name] = self.times.get(name, 0.0) + dt
+
+
+def _per_slice(fn, items: list, *, workers: int, desc: str, progress: bool, timer: _Timer,
+               stage: str | None = None) -> list:
+    """``fn(item, inner_progress)`` for every slice, in order; ``workers`` > 1 runs slices on a
+    thread pool (PyAV decoding, OpenCV and most of numpy release the GIL), with one bar over
+    the slices.
+
+    A result's ``"times"`` (stage -> seconds of that slice) are summed into ``timer`` as wall
+    time: split between the stages in proportion to their summed per-slice times when slices ran
+    in parallel. Without them the whole wall time goes to ``stage``.
+    """
+    from threadpoolctl import threadpool_limits
+
+    t0 = time.perf_counter()
+    # one BLAS thread: the per-frame products are small, and idle BLAS threads spinning beside
+    # the decoder and the slice threads cost more than they gave (register stage 27 -> 24 s)
+    with threadpool_limits(limits=1, user_api="blas"):
+        out = _run_slices(fn, items, max(1, min(int(workers), len(items))), desc, progress)
+    wall = time.perf_counter() - t0
+    per: dict[str, float] = {}
+    for r in out:
+        for k, v in r.pop("times", {}).items():
+            per[k] = per.get(k, 0.0) + v
+    if not per:
+        timer.add(stage or desc, wall)
+    else:
+        total = sum(per.values()) or 1.0
+        for k, v in per.items():
+            timer.add(k, wall * v / total)
+    return out
+
+
+def _run_slices(fn, items: list, workers: int, desc: str, progress: bool) -> list:
+    bar = dict(desc=desc, disable=None if progress else True)
+    if workers == 1:
+        return [fn(it, progress) for it in tqdm(items, **bar)]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(workers, thread_name_prefix="btfscan-slice") as pool:
+        futures = [pool.submit(fn, it, False) for it in items]
+        for f in tqdm(as_completed(futures), total=len(futures), **bar):
+            if f.exception() is not None:  # stop early: slices not started are not run
+                for g in futures:
+                    g.cancel()
+                break
+    failed = [f for f in futures if not f.cancelled() and f.exception() is not None]
+    if failed:
+        raise failed[0].exception()  # the first failing slice in slice order
+    return [f.result() for f in futures]
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,8 +473,8 @@ class _FrameRegistrar:
             ipc = ipc.reshape(-1, 2).astype(np.float32)
         # linearise only the part of the frame that is read (with the interpolation's margin)
         pts = [pm.reshape(-1, 2), ip] + ([ipc] if ipc is not None else [])
-        lo = np.min([p.min(axis=0) for p in pts], axis=0)
-        hi = np.max([p.max(axis=0) for p in pts], axis=0)
+        xy = np.concatenate([np.ascontiguousarray(p.T) for p in pts], axis=1)  # (2, N): fast row reductions
+        lo, hi = xy.min(axis=1), xy.max(axis=1)
         x0, y0 = (max(0, int(np.floor(v)) - 4) for v in lo)
         x1, y1 = min(raw.shape[1], int(np.ceil(hi[0])) + 5), min(raw.shape[0], int(np.ceil(hi[1])) + 5)
         if x1 - x0 < 2 or y1 - y0 < 2:
@@ -487,12 +539,23 @@ def process_capture(
     report: str | os.PathLike | None = None,
     settings: ProcessSettings = ProcessSettings(),
     progress: bool = True,
+    workers: int | None = None,
 ) -> Path:
-    """Process a capture folder into a slice set at ``out`` (``.zarr``); see the module docstring."""
+    """Process a capture folder into a slice set at ``out`` (``.zarr``); see the module docstring.
+
+    ``workers``: slices processed at once in the scan/select and register stages (threads;
+    default: one per core, at most 8). The result does not depend on it.
+    """
     from btfscan.io import create_imageset, load_capture
 
     t_all = time.perf_counter()
     timer = _Timer()
+    if workers is None:  # the cores this process may use (a container's share, not the host's)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        workers = min(8, cores or 1)
+    workers = int(workers)
+    if workers < 1:
+        raise BtfscanError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     if not out.name.endswith(".zarr"):
         raise BtfscanError(f"{out}: the output slice set's name must end in '.zarr'")
@@ -517,27 +580,27 @@ def process_capture(
     cam_key = cam.to_dict()
     sdict = settings.to_dict()
 
-    # ---- scan + select per slice
-    per_slice: list[dict[str, Any]] = []
-    for entry, path in tqdm(entries, desc="slices: scan+select", disable=None if progress else True):
+    # ---- scan + select per slice (slices in parallel: decoding and OpenCV release the GIL)
+    def scan_select(item, inner_progress: bool) -> dict[str, Any]:
+        entry, path = item
         label = f"slice {entry.name} ({path.name})"
         t0 = time.perf_counter()
         skey = cache.key("scan", {"video": file_fingerprint(path), "reduce": settings.scan_reduce})
         hit = cache.load(skey)
         if hit is None:
-            scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name)
+            scan = scan_video(path, reduce=settings.scan_reduce, progress=inner_progress, label=entry.name)
             cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale})
         else:
             a, m = hit
             scan = FrameScan(VideoInfo(**m["info"]), a["brightness"], a["sharpness"], a["saturated"], m["scale"])
-        timer.add("scan", time.perf_counter() - t0)
+        t_scan = time.perf_counter() - t0
         t0 = time.perf_counter()
         selkey = cache.key("select", {"scan": skey, "camera": cam_key, "layout": layout.to_dict(),
                                       "settings": settings.subset(_SELECT_KEYS), "rig": [rig.gantry.start_camera_azimuth_deg,
                                                                  entry.camera_rotation]})
         hit = cache.load(selkey)
         if hit is None:
-            sel, rot, geo = _select_slice(capture, entry, path, scan, cam, und, layout, settings, progress, label)
+            sel, rot, geo = _select_slice(capture, entry, path, scan, cam, und, layout, settings, inner_progress, label)
             gs = [geo[int(f)] for f in sel.frames]
             if any(isinstance(g, str) for g in gs):  # measured in round 1 only: measure now
                 raise BtfscanError(next(g for g in gs if isinstance(g, str)))
@@ -548,9 +611,12 @@ def process_capture(
             arrays, m = hit
             sel = FrameSelection.from_dict(m["selection"])
             rot = RotationModel(**m["rotation"])
-        timer.add("select", time.perf_counter() - t0)
-        per_slice.append({"entry": entry, "path": path, "scan": scan, "sel": sel, "rot": rot, "geo": arrays,
-                          "index": rig.canonical_index(entry), "selkey": selkey})
+        return {"entry": entry, "path": path, "scan": scan, "sel": sel, "rot": rot, "geo": arrays,
+                "index": rig.canonical_index(entry), "selkey": selkey,
+                "times": {"scan": t_scan, "select": time.perf_counter() - t0}}
+
+    per_slice = _per_slice(scan_select, entries, workers=workers, desc="slices: scan+select", progress=progress,
+                           timer=timer)
 
     # ---- plane fit
     t0 = time.perf_counter()
@@ -591,9 +657,7 @@ def process_capture(
     register = _FrameRegistrar(rig, chart, black, cam, plane, settings)
     n_px, pitch = register.n_px, register.pitch
 
-    results = []
-    for s in tqdm(per_slice, desc="slices: register+compensate", disable=None if progress else True):
-        t0 = time.perf_counter()
+    def register_slice(s, inner_progress: bool) -> dict[str, Any]:
         entry, spec = s["entry"], specs[s["index"]]
         rkey = cache.key("slice", {"select": s["selkey"], "plane": plane_fit["plane"],
                                    "settings": settings.subset(_SLICE_KEYS),
@@ -603,9 +667,7 @@ def process_capture(
                                    "response": rig.camera.response})
         hit = cache.load(rkey)
         if hit is not None:
-            results.append({**s, **hit[0], **hit[1]})
-            timer.add("register+compensate", time.perf_counter() - t0)
-            continue
+            return {**s, **hit[0], **hit[1]}
         sel = s["sel"]
         n = len(sel.frames)
         crops = np.empty((n, n_px, n_px, 3), np.float32)
@@ -638,7 +700,7 @@ def process_capture(
             wa = whit[0]
             window_pose = {int(f): None for f in wa["failed"]}
             window_pose.update({int(f): (r, t) for f, r, t in zip(wa["frames"], wa["rvec"], wa["tvec"])})
-        for k, img in iter_frames(s["path"], sorted(set(index) | set(members)), progress=progress, label=entry.name):
+        for k, img in iter_frames(s["path"], sorted(set(index) | set(members)), progress=inner_progress, label=entry.name):
             frame_label = f"slice {entry.name} frame {k}"
             if k in index:  # a chosen frame: its failures were handled by the selection
                 i = index[k][0]
@@ -673,7 +735,7 @@ def process_capture(
         images = crops.copy()
         directions = meas.copy()
         if averaging:
-            # each grid image: the hat-weighted mean of the frames around its azimuth, labelled with
+            # each grid image: the weighted mean of the frames around its azimuth, labelled with
             # the grid azimuth unless frames left out of the window moved their mean azimuth (by the
             # fitted rotation) by more than a tenth of a frame; the chosen frame stands for it where
             # none was usable
@@ -702,8 +764,10 @@ def process_capture(
         meta = {"roles": [sel.role[i] for i in order], "warnings": sel.warnings,
                 "rotation": s["rot"].to_dict()}
         cache.save(rkey, r, meta)
-        results.append({**s, **r, **meta})
-        timer.add("register+compensate", time.perf_counter() - t0)
+        return {**s, **r, **meta}
+
+    results = _per_slice(register_slice, per_slice, workers=workers, desc="slices: register+compensate",
+                         progress=progress, timer=timer, stage="register+compensate")
 
     # ---- colour
     t0 = time.perf_counter()

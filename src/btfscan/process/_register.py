@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -186,6 +187,19 @@ def _hough_side(edges: NDArray, p: NDArray, q: NDArray, band: float) -> NDArray:
     return best
 
 
+def _percentiles_10_90(prof: NDArray) -> tuple[NDArray, NDArray]:
+    """``np.percentile(prof, (10, 90), axis=1, keepdims=True)`` (linear method) from one sort:
+    np.percentile's own overhead dominated the border refinement of small profiles."""
+    srt = np.sort(prof, axis=1)
+    out = []
+    for q in (0.1, 0.9):
+        pos = q * (prof.shape[1] - 1)
+        i = int(np.floor(pos))
+        j = min(i + 1, prof.shape[1] - 1)
+        out.append((srt[:, i] + (pos - i) * (srt[:, j] - srt[:, i]))[:, None])
+    return out[0], out[1]
+
+
 def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, inside: NDArray, *,
                    half: float = 6.0, n_samples: int = 120) -> NDArray:
     """Refine a line by the falling (bright inside -> dark outside) 50 % crossings of intensity
@@ -203,8 +217,7 @@ def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, insid
     pts = base[:, None, :] + s[None, :, None] * n[None, None, :]
     prof = ndimage.map_coordinates(gray_f, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1,
                                    mode="nearest").reshape(pts.shape[:2])
-    lo = np.percentile(prof, 10, axis=1, keepdims=True)
-    hi = np.percentile(prof, 90, axis=1, keepdims=True)
+    lo, hi = _percentiles_10_90(prof)
     good = (hi - lo)[:, 0] > 10.0
     mid = (lo + hi) / 2
     # n points outwards (away from ``inside``): the outer edge falls from white to black along +n
@@ -404,19 +417,36 @@ def lattice_nodes(n: int, step: int = PROJECTION_LATTICE) -> NDArray[np.int64]:
 
 def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, int]) -> NDArray[np.float32]:
     """A smooth map (H, W[, C]) float32 from its values (len(rows), len(cols)[, C]) at lattice
-    nodes, by bicubic spline interpolation."""
+    nodes, by bicubic spline interpolation (FITPACK's interpolating tensor-product spline, as
+    ``scipy.interpolate.RectBivariateSpline``)."""
+    node = np.asarray(node, np.float64)
+    if min(len(rows), len(cols)) < 2:  # a single row or column: the nodes are every texel
+        return node.astype(np.float32).reshape(tuple(shape) + node.shape[2:])
+    # the interpolant is linear in the node values and separable: two small matrix products
+    # with the axes' cardinal splines (computed once per lattice), which also release the GIL
+    A_r = _cardinal_splines(tuple(int(r) for r in rows), int(shape[0]))
+    A_c = _cardinal_splines(tuple(int(c) for c in cols), int(shape[1]))
+    flat = node.reshape(node.shape[0], node.shape[1], -1)
+    out = np.einsum("ri,ijc,sj->rsc", A_r, flat, A_c, optimize=True).astype(np.float32)
+    return out.reshape(tuple(shape) + node.shape[2:])
+
+
+@functools.lru_cache(maxsize=16)
+def _cardinal_splines(nodes: tuple[int, ...], n: int) -> NDArray[np.float64]:
+    """(n, len(nodes)): column i is the interpolating spline (cubic, or of degree len(nodes) − 1
+    when fewer nodes) through the unit vector e_i at ``nodes``, evaluated at 0 … n−1."""
     from scipy.interpolate import RectBivariateSpline
 
-    node = np.asarray(node, np.float64)
-    flat = node.reshape(node.shape[0], node.shape[1], -1)
-    out = np.empty(tuple(shape) + (flat.shape[2],), np.float32)
-    r_all, c_all = np.arange(shape[0]), np.arange(shape[1])
-    kx, ky = min(3, len(rows) - 1), min(3, len(cols) - 1)
-    if kx < 1 or ky < 1:  # a single row or column: the nodes are every texel
-        return node.astype(np.float32).reshape(tuple(shape) + node.shape[2:])
-    for j in range(flat.shape[2]):
-        out[..., j] = RectBivariateSpline(rows, cols, flat[..., j], kx=kx, ky=ky)(r_all, c_all)
-    return out.reshape(tuple(shape) + node.shape[2:])
+    x = np.asarray(nodes, np.float64)
+    k = min(3, len(x) - 1)
+    other = np.arange(4.0)  # a dummy second axis on which every column is constant
+    A = np.empty((n, len(x)))
+    for i in range(len(x)):
+        e = np.zeros((len(x), len(other)))
+        e[i] = 1.0
+        A[:, i] = RectBivariateSpline(x, other, e, kx=k, ky=3)(np.arange(n), [0.0])[:, 0]
+    A.setflags(write=False)
+    return A
 
 
 def warp(image: NDArray, pmap: NDArray, *, interpolation: int = cv2.INTER_LINEAR) -> NDArray:
