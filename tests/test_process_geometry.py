@@ -193,6 +193,13 @@ def test_projection_map_lattice_matches_the_exact_projection():
     r = lattice_nodes(300)
     assert r[0] == 0 and r[-1] == 299 and np.all(np.diff(r) <= 10)
     np.testing.assert_allclose(from_lattice(e[np.ix_(r, r)], r, r, (300, 300)), e, rtol=1e-6)
+    # the same interpolant as scipy's RectBivariateSpline, per channel, on rough (random) node values
+    from scipy.interpolate import RectBivariateSpline
+
+    c = lattice_nodes(120)
+    v = np.random.default_rng(3).random((len(r), len(c), 2)) * 100
+    ref = np.stack([RectBivariateSpline(r, c, v[..., j])(np.arange(300), np.arange(120)) for j in range(2)], -1)
+    np.testing.assert_allclose(from_lattice(v, r, c, (300, 120)), ref, atol=2e-5)
     assert lattice_nodes(12).tolist() == list(range(12))
     # small maps are projected exactly
     small = projection_map(rv, t, K, dist, size=(12, 20), pitch_mm=0.5, plane=plane)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -196,8 +196,6 @@ def _run_slices(fn, items: list, workers: int, desc: str, progress: bool) -> lis
     bar = dict(desc=desc, disable=None if progress else True)
     if workers == 1:
         return [fn(it, progress) for it in tqdm(items, **bar)]
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(workers, thread_name_prefix="btfscan-slice") as pool:
         futures = [pool.submit(fn, it, False) for it in items]
         for f in tqdm(as_completed(futures), total=len(futures), **bar):

@@ -417,7 +417,7 @@ def lattice_nodes(n: int, step: int = PROJECTION_LATTICE) -> NDArray[np.int64]:
 
 def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, int]) -> NDArray[np.float32]:
     """A smooth map (H, W[, C]) float32 from its values (len(rows), len(cols)[, C]) at lattice
-    nodes, by bicubic spline interpolation (FITPACK's interpolating tensor-product spline, as
+    nodes, by bicubic spline interpolation (the interpolating tensor-product spline of
     ``scipy.interpolate.RectBivariateSpline``)."""
     node = np.asarray(node, np.float64)
     if min(len(rows), len(cols)) < 2:  # a single row or column: the nodes are every texel
@@ -433,18 +433,13 @@ def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, 
 
 @functools.lru_cache(maxsize=16)
 def _cardinal_splines(nodes: tuple[int, ...], n: int) -> NDArray[np.float64]:
-    """(n, len(nodes)): column i is the interpolating spline (cubic, or of degree len(nodes) − 1
-    when fewer nodes) through the unit vector e_i at ``nodes``, evaluated at 0 … n−1."""
-    from scipy.interpolate import RectBivariateSpline
+    """(n, len(nodes)): column i is the interpolating spline (cubic, not-a-knot — FITPACK's knots
+    for s = 0 — or of degree len(nodes) − 1 when fewer nodes) through the unit vector e_i at
+    ``nodes``, evaluated at 0 … n−1."""
+    from scipy.interpolate import make_interp_spline
 
     x = np.asarray(nodes, np.float64)
-    k = min(3, len(x) - 1)
-    other = np.arange(4.0)  # a dummy second axis on which every column is constant
-    A = np.empty((n, len(x)))
-    for i in range(len(x)):
-        e = np.zeros((len(x), len(other)))
-        e[i] = 1.0
-        A[:, i] = RectBivariateSpline(x, other, e, kx=k, ky=3)(np.arange(n), [0.0])[:, 0]
+    A = make_interp_spline(x, np.eye(len(x)), k=min(3, len(x) - 1))(np.arange(n))
     A.setflags(write=False)
     return A
 
