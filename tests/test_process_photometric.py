@@ -132,3 +132,66 @@ def test_beam_model_removes_the_interpolation_bias():
                                    model_target=led_irradiance(t3, L, beam_deg=20.0))
     assert np.abs(modelled * truth - 1).max() < 1e-4
     assert np.abs(plain * truth - 1).max() > 0.03
+
+
+def _flat_case(n=120, images=6, seed=3):
+    """Images of one stationary texture × a fixed large-scale pattern of the sample × a gain and a
+    smooth per-image trend (zero mean over the images, 1 at the centre): the texture-level
+    effect of every texel seeing its own light and view directions."""
+    from btfscan.process._register import texel_grid_mm
+
+    rng = np.random.default_rng(seed)
+    pitch = 0.1
+    x, y = texel_grid_mm(n, pitch)
+    tex = np.exp(0.4 * rng.standard_normal((n // 4, n // 4, 3))).repeat(4, 0).repeat(4, 1)
+    static = np.exp(0.05 * x + 0.02 * y * y)[..., None]  # the sample's own, in every image
+    coef = rng.normal(0, 0.08, (images, 6, 3))
+    coef[:, 0] = 0
+    coef -= coef.mean(axis=0)
+    scale = n * pitch / 2
+    trend = np.stack([np.exp(eval_surface(c, x, y, degree=2, scale=scale)) for c in coef])
+    gain = rng.uniform(0.2, 2.0, (images, 1, 1, 3))
+    clean = tex * static * gain
+    return clean, clean * trend, coef, x, y, scale
+
+
+def test_flat_fields_recover_and_remove_a_per_image_trend():
+    from btfscan.process import block_log_means, fit_flat_fields, flat_field
+
+    clean, seen, coef, x, y, scale = _flat_case()
+    nb = 15
+    c = (np.arange(nb) + 0.5 - nb / 2) * (x[0, 1] - x[0, 0]) * x.shape[1] / nb
+    bx, by = np.meshgrid(c, -c)
+    logs = np.stack([block_log_means(im, nb) for im in seen])
+    assert logs.shape == (len(seen), nb * nb, 3)
+    fit = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), degree=2, scale=scale)
+    assert fit.shape == coef.shape and np.all(fit[:, 0] == 0)
+    # the trend's coefficients (block means of a textured image: within 0.01 of the truth)
+    assert np.abs(fit - coef).max() < 0.01
+    out = np.stack([im * flat_field(f, x, y, degree=2, scale=scale) for im, f in zip(seen, fit)])
+    err_before = np.sqrt(np.mean((seen / clean - 1) ** 2))
+    err_after = np.sqrt(np.mean((out / clean - 1) ** 2))
+    assert err_before > 0.05 and err_after < 0.004
+    # the centre keeps its value; the sample's static pattern stays
+    assert np.allclose(flat_field(fit[0], np.zeros(1), np.zeros(1), degree=2, scale=scale), 1.0)
+    ratio = out.mean(axis=(0, 3)) / (clean.mean(axis=(0, 3)))
+    assert np.abs(ratio - 1).max() < 0.01
+    # without removing the static pattern it would be fitted (and lost) as a trend
+    nostatic = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), degree=2, scale=scale, static=False)
+    assert np.abs(nostatic[:, 1].mean(axis=0) - 0.05 * scale).max() < 0.05  # slope 0.3 (+ the texture's own)
+
+
+def test_flat_fields_leave_trendless_images_and_refuse_bad_input():
+    from btfscan.process import block_log_means, fit_flat_fields
+
+    rng = np.random.default_rng(0)
+    imgs = rng.uniform(0.1, 1.0, (4, 120, 120, 3)) * rng.uniform(0.5, 2, (4, 1, 1, 3))
+    pts = np.stack(np.meshgrid(np.arange(6.0) - 2.5, np.arange(6.0) - 2.5), -1).reshape(-1, 2)
+    logs = np.stack([block_log_means(im, 6) for im in imgs])
+    assert np.abs(fit_flat_fields(logs, pts, degree=1, scale=2.5)).max() < 0.05  # noise only
+    # a black image: the floor keeps the logs finite
+    assert np.all(np.isfinite(block_log_means(np.zeros((60, 60, 3)), 6)))
+    with pytest.raises(BtfscanError, match="degree"):
+        fit_flat_fields(logs, pts, degree=3)
+    with pytest.raises(BtfscanError, match="blocks"):
+        fit_flat_fields(logs[:, :10], pts)

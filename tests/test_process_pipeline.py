@@ -81,7 +81,7 @@ def test_end_to_end_accuracy(processed):
     html = (rep / "index.html").read_text()
     for src in re.findall(r"src='([^']+)'", html):
         assert (rep / src).is_file()
-    assert "Stage times" in html and "Colour chart" in html
+    assert "Stage times" in html and "Colour chart" in html and "Flat fields" in html
 
 
 def test_cache_resumes_and_reruns_only_what_changed(processed, capture, monkeypatch):
@@ -116,6 +116,40 @@ def test_slices_processed_in_parallel_give_the_same_slice_set(capture, tmp_path)
     assert {"scan", "select", "register+compensate"} <= set(times) and all(v >= 0 for v in times.values())
     with pytest.raises(BtfscanError, match="workers must be >= 1"):
         process_capture(root, tmp_path / "x.zarr", settings=SETTINGS, progress=False, workers=0)
+
+
+def test_flat_fields_are_stored_and_only_the_write_stage_reruns(processed, capture, tmp_path, monkeypatch):
+    import dataclasses
+
+    from btfscan.process import flat_field
+    from btfscan.process._register import texel_grid_mm
+
+    path, _, _ = processed
+    root, _ = capture
+    on, off = tmp_path / "on.zarr", tmp_path / "off.zarr"
+    for p in (on, off):  # the fixture's stage cache (other tests may rewrite its slice set)
+        shutil.copytree(Path(str(path) + ".work"), Path(str(p) + ".work"))
+
+    def boom(*a, **k):
+        raise AssertionError("stage recomputed although cached")
+
+    monkeypatch.setattr(_pipeline, "detect_border", boom)
+    monkeypatch.setattr(_pipeline._FrameRegistrar, "__call__", boom)
+    process_capture(root, on, settings=SETTINGS, progress=False)
+    process_capture(root, off, settings=dataclasses.replace(SETTINGS, flatten=False, dtype="float32"), progress=False)
+    a, b = open_imageset(on), open_imageset(off)
+    g_on, g_off = zarr.open_group(str(on), mode="r"), zarr.open_group(str(off), mode="r")
+    assert "flat_field" not in g_off and b.provenance["flat_field_span_pct"] is None
+    coef = g_on["flat_field"][...]
+    assert coef.shape == (240, 6, 3) and np.all(coef[:, 0] == 0)
+    x, y = texel_grid_mm(a.width, a.pixel_pitch_mm)
+    scale = a.width * a.pixel_pitch_mm / 2
+    imgs_off = b.images[...]
+    for k in range(0, 240, 7):  # flattened = unflattened × the stored field (float16 rounding)
+        want = imgs_off[k] * flat_field(coef[k], x, y, scale=scale)
+        assert np.allclose(a.images[k].astype(np.float32), want, rtol=2e-3, atol=1e-4)
+    span = a.provenance["flat_field_span_pct"]
+    assert 0 < span["median"] <= span["max"] < 50
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,7 +9,8 @@ Stages, each a pure function usable on its own:
   :func:`fit_sample_plane` (PCA-compression criterion)
 - directions: :func:`view_angles`, :func:`light_position`, :func:`light_angles`
 - photometry: :func:`linearize`, :func:`compensation_factor` (Eq. 1–2), :func:`resample_azimuth`,
-  :func:`fit_colour_matrix`, :func:`delta_e2000`
+  :func:`fit_colour_matrix`, :func:`delta_e2000`; the per-image trend across the crop from the
+  texels' own directions: :func:`block_log_means`, :func:`fit_flat_fields`, :func:`flat_field`
 - the whole pipeline: :func:`process_capture` with :class:`ProcessSettings`
 """
 
@@ -28,9 +29,12 @@ from btfscan.process._frames import (
     video_info,
 )
 from btfscan.process._photometric import (
+    block_log_means,
     compensation_factor,
     delta_e2000,
     fit_colour_matrix,
+    fit_flat_fields,
+    flat_field,
     linearize,
     resample_azimuth,
 )
@@ -47,8 +51,8 @@ from btfscan.process._register import (
 
 __all__ = [
     "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
-    "SamplePlane", "StageCache", "Undistorter", "calibrate_camera", "compensation_factor", "decode_frames",
-    "delta_e2000", "detect_border", "find_checkerboard", "fit_colour_matrix", "fit_rotation", "fit_sample_plane",
+    "SamplePlane", "StageCache", "Undistorter", "block_log_means", "calibrate_camera", "compensation_factor", "decode_frames",
+    "delta_e2000", "detect_border", "find_checkerboard", "fit_colour_matrix", "fit_flat_fields", "flat_field", "fit_rotation", "fit_sample_plane",
     "light_angles", "light_position", "linearize", "nominal_rotation", "pca_residual", "process_capture",
     "projection_map", "resample_azimuth", "scan_video", "select_frames", "solve_pose", "video_info", "view_angles",
 ]

@@ -323,7 +323,9 @@ def error_budget(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
     * ``total``: rel. RMS of P − directional (the error the reference comparison sees: the
       reference BTF and the sparse path are point samples at the texel centres);
     * ``geometry``: rig − directional, the finite arm distances (light and view vary across the
-      sample), which processing does not undo (nor does the paper);
+      sample), which the paper does not undo; the flat fields (``ProcessSettings.flatten``)
+      remove its large-scale part, so the budget compares like with like on a slice set
+      processed without them (``--no-flatten``), as in docs/processing.md;
     * ``sub_texel``: rig − rig_area, texture detail finer than the crop's pitch, which point
       samples alias and no sensor of this pitch can record;
     * ``camera``: P − rig_area, split into ``camera_blur`` (the part that the best-fitting

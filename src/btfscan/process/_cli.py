@@ -27,6 +27,11 @@ def register(subparsers) -> None:
                    help="each grid image is the mean of the registered frames within ± DEG of its azimuth "
                         "(equal weights, tapered over the outermost frame; default %(default)s°, twice the "
                         "paper's ±4 frames); 0: the paper's sharpest frame alone, resampled")
+    p.add_argument("--no-flatten", action="store_true",
+                   help="keep each image's large-scale trend across the crop (by default it is removed: texels "
+                        "off the centre see the LED and camera from their own directions; not in the paper)")
+    p.add_argument("--flatten-degree", type=int, default=d.flatten_degree, choices=(0, 1, 2),
+                   help="the trend's log surface: 0 plane, 1 bilinear, 2 quadratic (default)")
     p.add_argument("--window", type=int, default=d.window, help="± frames searched for the sharpest (default: the paper's 4 at 900 frames a turn, scaled to the video length)")
     p.add_argument("--black-degree", type=int, default=d.black_degree, choices=(0, 1, 2),
                    help="black-reference surface: 0 plane, 1 bilinear (default), 2 quadratic")
@@ -53,7 +58,8 @@ def register(subparsers) -> None:
                    "truth/reference.zarr (needs a fine reference: simulate --truth-size >= 48)")
     a.add_argument("--budget", action="store_true",
                    help="also split the per-image error at full resolution into rig geometry, camera blur "
-                   "and noise/compensation (one grid image per slice; see docs/processing.md)")
+                   "and noise/compensation (one grid image per slice; for a slice set processed with --no-flatten; see "
+                   "docs/processing.md)")
     a.set_defaults(func=_accuracy)
 
 
@@ -63,7 +69,8 @@ def _run(args: argparse.Namespace) -> int:
     s = dataclasses.replace(ProcessSettings(), fit_plane=not args.no_plane_fit, resample=not args.no_resample,
                             colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
                             dtype=args.dtype, warp_interpolation=args.warp,
-                            grid_average_deg=args.grid_average)
+                            grid_average_deg=args.grid_average, flatten=not args.no_flatten,
+                            flatten_degree=args.flatten_degree)
     path = process_capture(args.capture, args.out, report=args.report, settings=s,
                             progress=not args.no_progress, workers=args.workers)
     from btfscan.io import open_imageset

@@ -12,6 +12,7 @@ I_C = I_G · K (Eq. 2).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -32,8 +33,6 @@ def linearize(img: NDArray, response: str = "srgb") -> NDArray[np.float32]:
     lut = _lut(response)
     a = np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
     if a.ndim in (2, 3) and a.size and (a.ndim == 2 or a.shape[-1] <= 4):
-        import cv2
-
         return cv2.LUT(a, lut)  # multithreaded table look-up, float32 out
     return lut[a]
 
@@ -193,6 +192,65 @@ def resample_azimuth(
     shape = (-1,) + (1,) * (imgs.ndim - 1)
     out = (1 - w).reshape(shape).astype(np.float32) * imgs[lo] + w.reshape(shape).astype(np.float32) * imgs[hi]
     return out.astype(np.float32), lo, hi, w
+
+
+# --------------------------------------------------------------------------------------------
+# flat fields: the light and view directions vary across the sample
+
+
+def block_log_means(img: NDArray, blocks: int) -> NDArray[np.float64]:
+    """log of the mean of each of ``blocks``² equal areas of the (H, W, C) image: (blocks², C).
+
+    The floor added before the log (10⁻³ of the image's mean) keeps dark blocks from dominating
+    a fit in the log domain.
+    """
+    a = np.asarray(img, np.float32)
+    m = cv2.resize(a, (blocks, blocks), interpolation=cv2.INTER_AREA).reshape(blocks * blocks, -1)
+    floor = 1e-3 * max(float(a.mean()), 1e-9)
+    return np.log(np.maximum(m.astype(np.float64), 0.0) + floor)
+
+
+def fit_flat_fields(
+    block_logs: NDArray, points_mm: NDArray, *, degree: int = 2, scale: float = 10.0, static: bool = True
+) -> NDArray[np.float64]:
+    """Smooth log-brightness field of each image relative to its value at the crop centre.
+
+    ``block_logs`` (N, P, C) are :func:`block_log_means` of N images of one sample, taken at
+    block centres ``points_mm`` (P, 2) (origin at the crop centre, whose directions label the
+    image). A BTF image shows the texture under one light and one view direction, so apart from
+    the texture's own pattern it has no large-scale trend; on the rig it does, because every
+    texel sees the LED and the camera from its own directions (up to 3.4° from the centre's
+    with 250-mm arms), which brightens one side of a glossy sample. The trend is fitted per
+    image and channel as a low-order surface (``degree`` as :func:`fit_surface`) to the block
+    logs, less (``static``) their mean over the N images: the texture's fixed large-scale
+    pattern, which belongs to the sample and is kept. Returns coefficients (N, k, C) with the
+    constant term 0, so that :func:`flat_field` is 1 at the centre.
+
+    >>> xy = np.stack(np.meshgrid(np.linspace(-9, 9, 7), np.linspace(-9, 9, 7)), -1).reshape(-1, 2)
+    >>> pattern = np.sin(xy[:, :1])                       # the texture's own, in every image
+    >>> logs = np.stack([pattern + 0.01 * k * xy[:, :1] + 0.2 * k for k in range(3)])
+    >>> c = fit_flat_fields(logs, xy, degree=0)
+    >>> (np.round(c[:, 1:, 0], 3) + 0.0).tolist()    # slope 0.01·(k − 1) per mm × scale 10 mm
+    [[-0.1, 0.0], [0.0, 0.0], [0.1, 0.0]]
+    """
+    L = np.asarray(block_logs, np.float64)
+    if L.ndim != 3 or L.shape[1] != len(points_mm):
+        raise BtfscanError(f"block_logs must be (images, {len(points_mm)} blocks, channels), got {L.shape}")
+    if degree not in (0, 1, 2):
+        raise BtfscanError(f"flat-field degree must be 0 (plane), 1 (bilinear) or 2 (quadratic), got {degree}")
+    if static:
+        L = L - L.mean(axis=0)
+    A = _design(points_mm[:, 0], points_mm[:, 1], degree, scale)
+    n, p, c = L.shape
+    coef, *_ = np.linalg.lstsq(A, L.transpose(1, 0, 2).reshape(p, n * c), rcond=None)
+    coef = coef.reshape(-1, n, c).transpose(1, 0, 2).copy()
+    coef[:, 0] = 0.0  # the centre keeps its value
+    return coef
+
+
+def flat_field(coef: NDArray, x_mm: NDArray, y_mm: NDArray, *, degree: int = 2, scale: float = 10.0) -> NDArray[np.float32]:
+    """The factor (H, W, C) that removes one image's fitted trend (:func:`fit_flat_fields`)."""
+    return np.exp(-eval_surface(coef, x_mm, y_mm, degree=degree, scale=scale)).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

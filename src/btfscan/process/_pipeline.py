@@ -11,6 +11,7 @@ Stages (each cached in ``<out>.work/`` by a hash of its inputs and settings):
   slices      per slice: registration onto the sample plane, directions, black-reference
               compensation (Eq. 1–2), chart readings, azimuth resampling
   colour      3×3 matrix from the chart readings, ΔE2000
+  flatten     each image's large-scale trend across the crop (per-texel directions), removed
   write       the slice set (atomic), and the report
 """
 
@@ -54,9 +55,12 @@ from btfscan.process._frames import (
 )
 from btfscan.process._photometric import (
     black_ring_points,
+    block_log_means,
     compensation_factor,
     delta_e2000,
     fit_colour_matrix,
+    fit_flat_fields,
+    flat_field,
     led_irradiance,
     linearize,
     resample_azimuth,
@@ -114,11 +118,21 @@ class ProcessSettings:
     # 0.3 dB of per-image PSNR against the truth; see docs/processing.md, accuracy)
     warp_interpolation: str = "cubic"
     colour: bool = True
+    # remove each image's large-scale brightness trend across the crop (``fit_flat_fields``): every
+    # texel sees the LED and the camera from its own directions, not the centre's that label the
+    # image; wood01 end to end 1.48 -> 0.71 dB (docs/processing.md). Not in the paper.
+    flatten: bool = True
+    flatten_degree: int = 2  # of the fitted log surface: 0 plane, 1 bilinear, 2 quadratic
+    flatten_blocks: int = 15  # the fit reads the mean of flatten_blocks² equal areas of the crop
     dtype: str = "float16"
 
     def __post_init__(self):
         if not self.grid_average_deg >= 0:
             raise BtfscanError(f"grid_average_deg (--grid-average) must be >= 0 degrees, got {self.grid_average_deg}")
+        if self.flatten_degree not in (0, 1, 2):
+            raise BtfscanError(f"flatten_degree (--flatten-degree) must be 0, 1 or 2, got {self.flatten_degree}")
+        if not 3 <= self.flatten_blocks <= 100:
+            raise BtfscanError(f"flatten_blocks must be 3 to 100, got {self.flatten_blocks}")
         if self.warp_interpolation not in WARP_INTERPOLATION:
             raise BtfscanError(f"warp_interpolation must be one of {', '.join(WARP_INTERPOLATION)}, "
                                f"got {self.warp_interpolation!r}")
@@ -791,6 +805,27 @@ def process_capture(
     de_after = delta_e2000(mean_meas[okc] @ M.T, ref[okc])
     timer.add("colour", time.perf_counter() - t0)
 
+    # ---- flat fields (SPEC §4 step 6, beyond the paper): each image's trend across the crop
+    t0 = time.perf_counter()
+
+    def final(r):  # colour-corrected images of one slice
+        return np.clip(np.asarray(r["images"], np.float32) @ M.T.astype(np.float32), 0, None)
+
+    flat = flat_span_pct = None
+    x_mm, y_mm = register.x_mm, register.y_mm
+    if settings.flatten:
+        nb = settings.flatten_blocks
+        centres = (np.arange(nb) + 0.5 - nb / 2) * (n_px * pitch / nb)
+        bx, by = np.meshgrid(centres, -centres)  # block rows from max y down, as the texels
+        logs = np.concatenate([[block_log_means(im, nb) for im in final(r)] for r in results])
+        flat = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), degree=settings.flatten_degree,
+                               scale=n_px * pitch / 2)
+        # how much each image's trend spans over the crop (the report plots it)
+        fields = np.stack([flat_field(f, x_mm[::10, ::10], y_mm[::10, ::10], degree=settings.flatten_degree,
+                                      scale=n_px * pitch / 2).mean(axis=-1) for f in flat])
+        flat_span_pct = 100 * (fields.max(axis=(1, 2)) / fields.min(axis=(1, 2)) - 1)
+    timer.add("flatten", time.perf_counter() - t0)
+
     # ---- write
     t0 = time.perf_counter()
     dirs = np.concatenate([r["directions"] for r in results])
@@ -798,6 +833,8 @@ def process_capture(
     prov = {"capture": str(capture.root), "process_settings": sdict,
             "camera": cam.to_dict(), "plane": plane_fit, "colour_matrix": M.tolist(),
             "delta_e2000_mean": float(np.mean(de_after)), "delta_e2000_before_mean": float(np.mean(de_before)),
+            "flat_field_span_pct": None if flat is None else {"median": float(np.median(flat_span_pct)),
+                                                               "max": float(flat_span_pct.max())},
             "rotation": {r["entry"].name: r["rotation"] for r in results},
             "warnings": [w for r in results for w in r["warnings"]] + chart_warnings, "stage_times_s": timer.times}
     with create_imageset(out, directions=dirs, height=n_px, width=n_px, kind="slices", sampling="slices",
@@ -805,9 +842,15 @@ def process_capture(
                          slices=specs) as w:
         start = 0
         for r in results:
-            img = np.asarray(r["images"], np.float32) @ M.T.astype(np.float32)
-            w.write(start, np.clip(img, 0, None))
+            img = final(r)
+            if flat is not None:
+                for j in range(len(img)):
+                    img[j] *= flat_field(flat[start + j], x_mm, y_mm, degree=settings.flatten_degree,
+                                         scale=n_px * pitch / 2)
+            w.write(start, img)
             start += len(img)
+        if flat is not None:  # log-surface coefficients (flat_field): a user can undo or inspect them
+            w.add_array("flat_field", flat.astype(np.float32))
         w.add_array("frame_index", np.concatenate([r["frames"] for r in results]).astype(np.int32))
         w.add_array("measured_directions", np.concatenate([r["measured"] for r in results]))
         w.add_array("exposure_factor", np.concatenate([r["kscale"] for r in results]))
@@ -823,6 +866,7 @@ def process_capture(
         t0 = time.perf_counter()
         write_report(report, capture=capture, results=results, camera=cam, plane_fit=plane_fit, colour_matrix=M,
                      chart_measured=mean_meas, chart_reference=ref, delta_e_before=de_before,
-                     delta_e_after=de_after, times=timer.times, layout=layout, undistorter=und)
+                     delta_e_after=de_after, times=timer.times, layout=layout, undistorter=und,
+                     flat_span_pct=flat_span_pct)
         timer.add("report", time.perf_counter() - t0)
     return w.path

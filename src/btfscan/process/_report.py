@@ -24,7 +24,7 @@ def _png(path: Path, rgb_float_or_u8: np.ndarray, *, width: int | None = None) -
 
 
 def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix, chart_measured, chart_reference,
-                 delta_e_before, delta_e_after, times, layout, undistorter) -> Path:
+                 delta_e_before, delta_e_after, times, layout, undistorter, flat_span_pct=None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,6 +90,22 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
         fig.savefig(out / f"{name}_exposure.png", dpi=80)
         plt.close(fig)
         parts.append(f"<img src='{name}_exposure.png'>")
+    # flat fields
+    if flat_span_pct is not None:
+        fig, ax = plt.subplots(figsize=(6, 3))
+        start = 0
+        for r in results:
+            d = np.asarray(r["directions"])
+            ax.plot(d[:, 3], flat_span_pct[start:start + len(d)], "o", ms=3, label=r["entry"].name)
+            start += len(d)
+        ax.set_xlabel("φv (deg)"), ax.set_ylabel("trend removed, max/min − 1 (%)"), ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / "flat_fields.png", dpi=80)
+        plt.close(fig)
+        parts.append("<h2>Flat fields</h2><p>Each image's large-scale brightness trend across the crop, removed "
+                     "because texels off the centre see the LED and the camera from their own directions "
+                     f"(median span {np.median(flat_span_pct):.1f} %, largest {np.max(flat_span_pct):.1f} %)."
+                     "</p><img src='flat_fields.png'>")
     # chart
     parts.append(f"<h2>Colour chart</h2><p>mean ΔE2000 before {np.mean(delta_e_before):.2f}, after "
                  f"{np.mean(delta_e_after):.2f}; matrix {np.round(colour_matrix, 4).tolist()}</p>")
