@@ -47,6 +47,7 @@ def test_process_accuracy_cli_prints_the_metrics_and_the_budget(processed, capsy
     text = capsys.readouterr().out
     r = json.loads(text[: text.rindex("}") + 1])
     assert set(r["error_budget"]) >= {"total", "geometry", "camera", "noise", "blur_sigma_px_median"}
+    assert r["frames_per_slice"] == 60  # 4 s at 15 fps
 
 
 def test_error_budget_is_zero_for_the_rig_model_and_sees_the_camera(processed, tmp_path):

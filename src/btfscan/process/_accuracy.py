@@ -124,7 +124,34 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
         "exposure_residual_pct": float(100 * np.sqrt(np.mean(expo_res**2))),
         "delta_e2000_mean": float(prov.get("delta_e2000_mean", np.nan)),
         "stage_times_s": prov.get("stage_times_s", {}),
+        "frames_per_slice": int(min(np.unique(np.asarray(cols["slice"]), return_counts=True)[1])),
     }
+
+
+FULL_LENGTH_FRAMES = 900  # issue 4's targets are for full-length captures (8 × 900 frames)
+
+
+def target_summary(r: dict) -> str | None:
+    """One line naming the metrics of ``r`` above :data:`TARGETS` (None if none), with a word on
+    short captures, for which the targets are not meant.
+
+    >>> line = target_summary({"psnr_gap_db": 1.8, "corner_rms_px": 0.2, "frames_per_slice": 180})
+    >>> line[:37], "full-length captures (900 frames a slice), this one has 180" in line
+    ('above target: psnr_gap_db (1.8 > 1.5)', True)
+    >>> target_summary({"psnr_gap_db": 1.8, "frames_per_slice": 900})
+    'above target: psnr_gap_db (1.8 > 1.5)'
+    >>> target_summary({"psnr_gap_db": 0.7, "frames_per_slice": 900}) is None
+    True
+    """
+    failed = [k for k, lim in TARGETS.items() if k in r and not (r[k] <= lim)]
+    if not failed:
+        return None
+    line = "above target: " + ", ".join(f"{k} ({r[k]:.3g} > {TARGETS[k]:g})" for k in failed)
+    n = r.get("frames_per_slice")
+    if n is not None and n < FULL_LENGTH_FRAMES:
+        line += (f"; the targets are for full-length captures ({FULL_LENGTH_FRAMES} frames a slice), this one "
+                 f"has {n}: fewer frames a turn miss narrow highlights and average less (docs/processing.md)")
+    return line
 
 
 _HEADER = ["| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "

@@ -85,7 +85,7 @@ def _accuracy(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from btfscan.process._accuracy import TARGETS, accuracy, write_docs_table
+    from btfscan.process._accuracy import accuracy, target_summary, write_docs_table
 
     r = accuracy(args.capture, args.slices)
     if args.end_to_end:
@@ -102,7 +102,7 @@ def _accuracy(args: argparse.Namespace) -> int:
     if args.docs:
         name = args.name or Path(args.capture).name
         write_docs_table(args.docs, name, r, command="btfscan process-accuracy CAPTURE --slices SLICES --docs DOCS")
-    failed = [k for k, lim in TARGETS.items() if k in r and not (r[k] <= lim)]
-    if failed:
-        print("above target: " + ", ".join(failed))
+    summary = target_summary(r)
+    if summary:
+        print(summary)
     return 0
