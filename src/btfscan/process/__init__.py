@@ -51,8 +51,9 @@ from btfscan.process._register import (
 
 __all__ = [
     "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
-    "SamplePlane", "StageCache", "Undistorter", "block_log_means", "calibrate_camera", "compensation_factor", "decode_frames",
-    "delta_e2000", "detect_border", "find_checkerboard", "fit_colour_matrix", "fit_flat_fields", "flat_field", "fit_rotation", "fit_sample_plane",
-    "light_angles", "light_position", "linearize", "nominal_rotation", "pca_residual", "process_capture",
-    "projection_map", "resample_azimuth", "scan_video", "select_frames", "solve_pose", "video_info", "view_angles",
+    "SamplePlane", "StageCache", "Undistorter", "block_log_means", "calibrate_camera", "compensation_factor",
+    "decode_frames", "delta_e2000", "detect_border", "find_checkerboard", "fit_colour_matrix",
+    "fit_flat_fields", "flat_field", "fit_rotation", "fit_sample_plane", "light_angles", "light_position",
+    "linearize", "nominal_rotation", "pca_residual", "process_capture", "projection_map", "resample_azimuth",
+    "scan_video", "select_frames", "solve_pose", "video_info", "view_angles",
 ]

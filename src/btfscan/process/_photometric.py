@@ -248,7 +248,9 @@ def fit_flat_fields(
     return coef
 
 
-def flat_field(coef: NDArray, x_mm: NDArray, y_mm: NDArray, *, degree: int = 2, scale: float = 10.0) -> NDArray[np.float32]:
+def flat_field(
+    coef: NDArray, x_mm: NDArray, y_mm: NDArray, *, degree: int = 2, scale: float = 10.0
+) -> NDArray[np.float32]:
     """The factor (H, W, C) that removes one image's fitted trend (:func:`fit_flat_fields`)."""
     return np.exp(-eval_surface(coef, x_mm, y_mm, degree=degree, scale=scale)).astype(np.float32)
 

@@ -98,7 +98,9 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
             d = np.asarray(r["directions"])
             ax.plot(d[:, 3], flat_span_pct[start:start + len(d)], "o", ms=3, label=r["entry"].name)
             start += len(d)
-        ax.set_xlabel("φv (deg)"), ax.set_ylabel("trend removed, max/min − 1 (%)"), ax.legend(fontsize=6, ncol=2)
+        ax.set_yscale("log")  # a few per cent on most images, up to ×3 on specular ones
+        ax.set_xlabel("φv (deg)"), ax.set_ylabel("trend removed, max/min − 1 (%)")
+        ax.legend(fontsize=6, ncol=2, loc="upper left")
         fig.tight_layout()
         fig.savefig(out / "flat_fields.png", dpi=80)
         plt.close(fig)
