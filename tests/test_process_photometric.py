@@ -159,9 +159,10 @@ def test_flat_fields_recover_and_remove_a_per_image_trend():
     from btfscan.process import block_log_means, fit_flat_fields, flat_field
 
     clean, seen, coef, x, y, scale = _flat_case()
+    from btfscan.process._register import texel_grid_mm
+
     nb = 15
-    c = (np.arange(nb) + 0.5 - nb / 2) * (x[0, 1] - x[0, 0]) * x.shape[1] / nb
-    bx, by = np.meshgrid(c, -c)
+    bx, by = texel_grid_mm(nb, 2 * scale / nb)  # block centres
     logs = np.stack([block_log_means(im, nb) for im in seen])
     assert logs.shape == (len(seen), nb * nb, 3)
     fit = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), degree=2, scale=scale)

@@ -251,8 +251,11 @@ def fit_flat_fields(
 def flat_field(
     coef: NDArray, x_mm: NDArray, y_mm: NDArray, *, degree: int = 2, scale: float = 10.0
 ) -> NDArray[np.float32]:
-    """The factor (H, W, C) that removes one image's fitted trend (:func:`fit_flat_fields`)."""
-    return np.exp(-eval_surface(coef, x_mm, y_mm, degree=degree, scale=scale)).astype(np.float32)
+    """The factor (..., H, W, C) that removes the fitted trends (:func:`fit_flat_fields`) of
+    coefficients (..., k, C): one image's, or a stack's from one design matrix."""
+    c = np.asarray(coef, np.float64)
+    log_trend = np.tensordot(c, _design(x_mm, y_mm, degree, scale), axes=([-2], [-1]))  # (..., C, *xy)
+    return np.exp(-np.moveaxis(log_trend, c.ndim - 2, -1)).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

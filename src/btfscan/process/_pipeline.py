@@ -812,17 +812,14 @@ def process_capture(
         return np.clip(np.asarray(r["images"], np.float32) @ M.T.astype(np.float32), 0, None)
 
     flat = flat_span_pct = None
-    x_mm, y_mm = register.x_mm, register.y_mm
+    surface = {"degree": settings.flatten_degree, "scale": n_px * pitch / 2}
     if settings.flatten:
         nb = settings.flatten_blocks
-        centres = (np.arange(nb) + 0.5 - nb / 2) * (n_px * pitch / nb)
-        bx, by = np.meshgrid(centres, -centres)  # block rows from max y down, as the texels
+        bx, by = texel_grid_mm(nb, n_px * pitch / nb)  # block centres, laid out as the texels
         logs = np.concatenate([[block_log_means(im, nb) for im in final(r)] for r in results])
-        flat = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), degree=settings.flatten_degree,
-                               scale=n_px * pitch / 2)
+        flat = fit_flat_fields(logs, np.column_stack([bx.ravel(), by.ravel()]), **surface)
         # how much each image's trend spans over the crop (the report plots it)
-        fields = np.stack([flat_field(f, x_mm[::10, ::10], y_mm[::10, ::10], degree=settings.flatten_degree,
-                                      scale=n_px * pitch / 2).mean(axis=-1) for f in flat])
+        fields = flat_field(flat, register.x_mm[::10, ::10], register.y_mm[::10, ::10], **surface).mean(axis=-1)
         flat_span_pct = 100 * (fields.max(axis=(1, 2)) / fields.min(axis=(1, 2)) - 1)
     timer.add("flatten", time.perf_counter() - t0)
 
@@ -844,9 +841,7 @@ def process_capture(
         for r in results:
             img = final(r)
             if flat is not None:
-                for j in range(len(img)):
-                    img[j] *= flat_field(flat[start + j], x_mm, y_mm, degree=settings.flatten_degree,
-                                         scale=n_px * pitch / 2)
+                img *= flat_field(flat[start:start + len(img)], register.x_mm, register.y_mm, **surface)
             w.write(start, img)
             start += len(img)
         if flat is not None:  # log-surface coefficients (flat_field): a user can undo or inspect them
