@@ -3,8 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# btf-extractor (the reference reader of Bonn's UBO2014 files) needs numpy<2 and a Cython<0.30 build
+# without build isolation, so it lives in its own environment; tests/test_ubo2014.py runs it.
+UBO_VENV := .venv-ubo
+UBO_STAMP := $(UBO_VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench fuzz venv ubo-venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,14 +18,27 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-demo: $(STAMP)
-	$(PY) -m btfscan.demo --out demo-output
+$(UBO_STAMP):
+	$(PYTHON) -m venv $(UBO_VENV)
+	$(UBO_VENV)/bin/python -m pip install -q --upgrade pip
+	$(UBO_VENV)/bin/python -m pip install -q 'numpy<2' 'Cython<0.30' poetry-core setuptools wheel
+	$(UBO_VENV)/bin/python -m pip install -q --no-build-isolation btf-extractor==1.7.0
+	touch $(UBO_STAMP)
 
-test: $(STAMP)
+ubo-venv: $(UBO_STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/btfscan demo --out demo-output --force
+
+test: $(STAMP) $(UBO_STAMP)
 	$(PY) -m pytest -n 2 tests src/btfscan
 
-bench: $(STAMP)
+# every reader fuzzed (10^5 cases in all) and SIGKILL of the writing commands (tests/fuzz.py); prints the counts
+fuzz: $(STAMP)
+	$(PY) -m tests.fuzz --cases 100000 --kills 10 --json fuzz-results.json
+
+bench: $(STAMP) $(UBO_STAMP)
 	$(PY) -m benchmarks.run --out bench-results
 
 clean:
-	rm -rf $(VENV) demo-output bench-results
+	rm -rf $(VENV) $(UBO_VENV) demo-output bench-results

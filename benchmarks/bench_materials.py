@@ -1,4 +1,4 @@
-"""Benchmarks of the procedural materials (issue 2 part 4).
+"""Benchmarks of the procedural materials (docs/materials.md).
 
 - ``btfscan reference`` of a 128×128 patch (goal ≤ 60 s on 2 cores);
 - one ``shade`` frame of a 400×400 patch with per-texel light and view

@@ -1,6 +1,6 @@
-"""The ``model`` reconstruction method (issue 5): speed, memory and quality.
+"""The ``model`` reconstruction method: speed, memory and quality.
 
-* speed: fit + reconstruct a 300×300 crop (issue 5: ≤ 60 s on the 2-core machine),
+* speed: fit + reconstruct a 300×300 crop (goal: ≤ 60 s on the 2-core machine),
   in memory block by block (64×64, outputs discarded: the method's own cost) and
   store to store through ``btfscan.reconstruct.reconstruct`` (includes writing the
   6561-image float16 BTF), each in a fresh subprocess that polls its peak RSS.
@@ -8,7 +8,7 @@
   tiled to 300×300, with 1 % multiplicative noise so no two texels are equal.
 * quality: linear PSNR (mean over the 6561 outputs of per-image PSNR, peak 1) of
   isotropic / additive / model against the exact reference for the seven
-  textured reference materials on a 12×12 crop, the default α (issue 5 targets:
+  textured reference materials on a 12×12 crop, the default α (targets:
   model ≥ additive + 3 dB on average, never worse than additive by > 0.5 dB).
 """
 
@@ -56,7 +56,7 @@ if mode == "array":
             y = p.apply(blk)
             del y
 else:
-    reconstruct(src, sys.argv[3], method="model", block=64, progress=False)
+    reconstruct(src, sys.argv[3], method="model", block=64, progress=False, overwrite=True)
 dt, c1 = time.perf_counter() - t0, proc.cpu_times()
 done.set()
 peak[0] = max(peak[0], proc.memory_info().rss)
@@ -66,16 +66,17 @@ print(json.dumps({"seconds": dt, "fit_seconds": fit_s, "cpu_seconds": cpu, "peak
 
 
 def _input_store(path: pathlib.Path) -> pathlib.Path:
+    from btfscan.geometry import DEFAULT_PITCH_MM
     from btfscan.io import create_imageset
     from btfscan.materials import get_material
-    from btfscan.reconstruct._model_compare import material_samples
+    from btfscan.studies import material_samples
 
     tile, dirs, idx, slices, _ = material_samples(get_material("fabric38"), size=TILE, reference=False)
     x = np.tile(tile, (1, SIZE // TILE, SIZE // TILE, 1))
     x *= (1 + 0.01 * np.random.default_rng(0).standard_normal(x.shape)).astype(np.float32)
     np.maximum(x, 0, out=x)
     with create_imageset(path, directions=dirs, height=SIZE, width=SIZE, kind="slices", sampling="slices",
-                         dtype="float32", slice_index=idx, slices=slices, pixel_pitch_mm=0.0747) as w:
+                         dtype="float32", slice_index=idx, slices=slices, pixel_pitch_mm=DEFAULT_PITCH_MM, overwrite=True) as w:
         w.images[:] = x
     return path
 
@@ -87,7 +88,7 @@ def _child(mode: str, src: pathlib.Path, out: pathlib.Path | None = None) -> dic
 
 
 def _quality() -> dict:
-    from btfscan.reconstruct._model_compare import compare_materials
+    from btfscan.studies import compare_materials
 
     methods = (("isotropic", "isotropic", {}), ("additive", "additive", {}), ("model", "model", {}))
     t0 = time.perf_counter()

@@ -1,8 +1,8 @@
 """Benchmark of ``btfscan process``: a full-length capture (8 × 900 frames, 1280×720) processed,
-time per stage and peak memory (issue 4 goal: ≤ 90 s on 2 cores, ≤ 3 GB).
+time per stage and peak memory (goal: ≤ 90 s on 2 cores, ≤ 3 GB).
 
 The capture comes from the virtual gantry (``btfscan simulate``) when it is available, else
-from the process stage's own small renderer (``btfscan.process._synth``; the frames are
+from the process stage's own small renderer (``tests/helpers/synth.py``; the frames are
 rendered at 72 poses per turn and repeated to 900 frames). It is made once under
 ``out_dir/capture`` and reused. ``BTFSCAN_BENCH_PROCESS_SECONDS`` (default 30) shortens the slices.
 """
@@ -22,7 +22,7 @@ def _make_capture(root: Path, seconds: float) -> str:
     if (root / "rig.toml").exists():
         return "cached"
     try:
-        from btfscan.simulate._gantry import GantrySettings, simulate
+        from btfscan.simulate import GantrySettings, simulate
 
         simulate("fabric38", root, settings=GantrySettings(seconds_per_slice=seconds, fps=30.0,
                                                            resolution=(1280, 720), truth_size=16, workers=2),
@@ -30,11 +30,11 @@ def _make_capture(root: Path, seconds: float) -> str:
         return "btfscan simulate fabric38"
     except ImportError:
         pass
-    from btfscan.process._synth import write_synthetic_capture
+    from tests.helpers.synth import write_synthetic_capture
 
     write_synthetic_capture(root, width=1280, height=720, focal_px=3200.0, frames_per_slice=int(seconds * 30),
                             crop_px=300)
-    return "btfscan.process._synth"
+    return "tests.helpers.synth"
 
 
 def run(out_dir: Path) -> dict:
@@ -55,7 +55,7 @@ def run(out_dir: Path) -> dict:
         "from btfscan.process import process_capture\n"
         "from btfscan.io import open_imageset\n"
         "t = time.perf_counter()\n"
-        f"p = process_capture({str(cap)!r}, {str(out)!r}, progress=False)\n"
+        f"p = process_capture({str(cap)!r}, {str(out)!r}, progress=False, overwrite=True)\n"
         "wall = time.perf_counter() - t\n"
         "ds = open_imageset(p)\n"
         "print(json.dumps({'wall_s': wall, 'stage_times_s': ds.provenance['stage_times_s'],\n"

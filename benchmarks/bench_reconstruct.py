@@ -1,4 +1,4 @@
-"""Reconstruction speed and memory (issue 2: 128² tile ≤ 2 s, 300² crop ≤ 15 s and ≤ 2 GB).
+"""Reconstruction speed and memory (goals: 128² tile ≤ 2 s, 300² crop ≤ 15 s and ≤ 2 GB).
 
 Synthetic slice stores (Lambert + a Phong lobe with a per-texel random albedo
 and gloss) keep this independent of the materials' speed. Each store-to-store
@@ -22,7 +22,7 @@ PAPER_TEXELS_PER_S = 5.0
 
 
 def synthetic_slices(path: pathlib.Path, n: int, *, seed: int = 0) -> pathlib.Path:
-    from btfscan.geometry import angles_to_vectors, rig_slices
+    from btfscan.geometry import DEFAULT_PITCH_MM, angles_to_vectors, rig_slices
     from btfscan.io import create_imageset
     from btfscan.simulate import slice_directions
 
@@ -34,7 +34,7 @@ def synthetic_slices(path: pathlib.Path, n: int, *, seed: int = 0) -> pathlib.Pa
     c = np.clip(np.sum(wi * np.array([-1.0, -1.0, 1.0]) * wo, axis=-1), 0.0, 1.0)
     rng = np.random.default_rng(seed)
     with create_imageset(path, directions=dirs, height=n, width=n, kind="slices", sampling="slices",
-                         dtype="float32", slice_index=idx, slices=slices, pixel_pitch_mm=0.0747) as w:
+                         dtype="float32", slice_index=idx, slices=slices, pixel_pitch_mm=DEFAULT_PITCH_MM) as w:
         for r0 in range(0, n, 64):
             h = min(64, n - r0)
             albedo = rng.uniform(0.05, 0.8, (1, h, n, 3)).astype(np.float32)

@@ -1,6 +1,6 @@
-"""Benchmark of the virtual gantry (issue 3): a full default capture and the 6-s capture.
+"""Benchmark of the virtual gantry: a full default capture and the 6-s capture.
 
-Goals (issue 3): full default capture (8 × 900 frames at 1280×720) in ≤ 4 min with peak memory
+Goals: full default capture (8 × 900 frames at 1280×720) in ≤ 4 min with peak memory
 ≤ 4 GB; ``--seconds-per-slice 6`` in ≤ 40 s. The dense 300² reference BTF of truth/ is not part of
 the timed capture (truth_size=0 here; per-frame truth is written): it is the materials package's
 ``write_reference`` and is timed by its own benchmark.
@@ -50,7 +50,7 @@ class _PeakRSS:
 
 
 def _one(seconds: float, work: Path) -> dict:
-    from btfscan.simulate._gantry import GantrySettings, simulate
+    from btfscan.simulate import GantrySettings, simulate
 
     s = GantrySettings(seconds_per_slice=seconds, truth_size=0)
     out = work / f"capture_{seconds:g}s"
@@ -58,8 +58,7 @@ def _one(seconds: float, work: Path) -> dict:
     with _PeakRSS() as mem:
         simulate(MATERIAL, out, settings=s, progress=False)
     wall = time.perf_counter() - t0
-    from btfscan.simulate._gantry import make_rig
-    from btfscan.simulate._gantry_scene import build_scene
+    from btfscan.simulate import build_scene, make_rig
 
     frames = sum(sl.n_frames for sl in build_scene(s, make_rig(s)).slices)  # ≥ 8 × seconds × fps: full turns
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())

@@ -10,7 +10,7 @@ import tomli_w
 from btfscan import BtfscanError
 from btfscan.geometry import rig_slices
 from btfscan.io import default_rig, load_capture, load_chart, load_rig, save_rig
-from btfscan.io._capture import rig_to_dict
+from btfscan.io import rig_to_dict
 
 
 def test_rig_round_trip(tmp_path):

@@ -1,4 +1,4 @@
-"""Rig design study and method comparison (issue 5 items 3 and 4): fast, tiny sizes."""
+"""Rig design study and method comparison: fast, tiny sizes."""
 
 from __future__ import annotations
 
@@ -7,33 +7,29 @@ import json
 import numpy as np
 import pytest
 
-from btfscan._errors import BtfscanError
-from btfscan.cli import main
+from btfscan import BtfscanError
 from btfscan.geometry import rig_slices
 from btfscan.materials import get_material
-from btfscan.reconstruct._design import design_study
-from btfscan.reconstruct._model_compare import (
-    BEGIN_MARK,
-    END_MARK,
+from btfscan.simulate import MaterialSource, choose_azimuths, slice_directions
+from btfscan.studies import (
     comparison_markdown,
+    design_study,
     material_sample_sets,
     numba_threads,
     run_comparison,
-    update_markdown,
 )
+from btfscan.studies import write_comparison_markdown as update_markdown
 
 SIZE = 7  # the SSIM window
 
 
 def test_batched_samples_match_single_alpha_path():
     """One batched scan for several α gives exactly the samples of the one-α `btfscan sparse` path."""
-    from btfscan.simulate._sparse import _MaterialSource, choose_azimuths, slice_directions
-
     m = get_material("iso-glossy")
     sets = material_sample_sets(m, size=SIZE, arm_offsets=[75.0, 150.0])
     for alpha, (x, d, k, sl) in zip((75.0, 150.0), sets):
         slices = rig_slices(arm_offset=alpha)
-        src = _MaterialSource(m, SIZE, 0.0747, "x")
+        src = MaterialSource(m, SIZE, 0.0747, "x")
         with numba_threads(1):  # thousands of tiny kernel calls: threads only cost here
             b = src.brightness(np.concatenate([s.directions(np.arange(360.0)) for s in slices])).reshape(8, 360)
         d0, k0 = slice_directions(slices, [choose_azimuths(r) for r in b])
@@ -73,9 +69,9 @@ def test_elevation_pairs_and_groups():
     assert "best_elevations" in res["recommended"]
 
 
-def test_cli_writes_table_json_plot(tmp_path):
+def test_cli_writes_table_json_plot(tmp_path, run_cli):
     out = tmp_path / "ds"
-    rc = main(["design-study", "--alphas", "90", "180", "--materials", "lambert-white", "--size", str(SIZE),
+    rc = run_cli(["design-study", "--arm-offsets", "90", "180", "--materials", "lambert-white", "--size", str(SIZE),
                "--method", "additive", "--out", str(out), "--quiet"])
     assert rc == 0
     data = json.loads((out / "design-study.json").read_text())
@@ -108,14 +104,14 @@ def test_bad_arguments_raise(kw):
     [
         ["design-study", "--materials", "no-such-material"],
         ["design-study", "--method", "no-such-method"],
-        ["design-study", "--alphas", "360"],
-        ["design-study", "--alphas", "-5"],
+        ["design-study", "--arm-offsets", "360"],
+        ["design-study", "--arm-offsets", "-5"],
         ["compare-methods", "--materials", "no-such-material"],
-        ["compare-methods", "--alpha", "400"],
+        ["compare-methods", "--arm-offsets", "400"],
     ],
 )
-def test_bad_arguments_exit_nonzero(argv, tmp_path, capsys):
-    rc = main([*argv, "--size", str(SIZE), "--quiet"] + (["--out", str(tmp_path)] if argv[0] == "design-study" else []))
+def test_bad_arguments_exit_nonzero(argv, tmp_path, capsys, run_cli):
+    rc = run_cli([*argv, "--size", str(SIZE), "--quiet"] + (["--out", str(tmp_path)] if argv[0] == "design-study" else []))
     assert rc != 0
     assert "error" in capsys.readouterr().err
     assert not (tmp_path / "design-study.json").exists()
@@ -137,4 +133,4 @@ def test_comparison_tuned_held_out_and_doc_block(tmp_path):
     update_markdown(doc, md, command="btfscan compare-methods ...")
     update_markdown(doc, md, command="btfscan compare-methods ...")  # replaces, does not duplicate
     t = doc.read_text()
-    assert t.startswith("# Doc\n\ntext\n") and t.count(BEGIN_MARK) == 1 and t.count(END_MARK) == 1
+    assert t.startswith("# Doc\n\ntext\n") and t.count("<!-- compare-methods:begin") == 1 and t.count("<!-- compare-methods:end -->") == 1

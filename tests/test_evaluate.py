@@ -1,4 +1,4 @@
-"""Evaluation: PSNR/SSIM against analytic values and skimage, breakdowns, errors, the quality table."""
+"""Evaluation: PSNR/SSIM against analytic values and skimage, breakdowns, errors, the contact sheet."""
 
 from __future__ import annotations
 
@@ -20,16 +20,9 @@ from btfscan.evaluate import (
     srgb_encode,
 )
 from btfscan.geometry import btf_directions
-from btfscan.io import open_imageset, write_imageset
+from btfscan.io import open_imageset
 
 DIRS = btf_directions()
-
-
-def _btf(path, images, directions=DIRS, **kw):
-    kw.setdefault("kind", "btf")
-    kw.setdefault("sampling", "utia81" if len(directions) == 6561 else "custom")
-    kw.setdefault("dtype", "float32")
-    return write_imageset(path, images, directions, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -88,41 +81,41 @@ def test_ssim_small_images_use_smaller_window():
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float16"])
-def test_identical_sets(tmp_path, ref_images, dtype):
-    p = _btf(tmp_path / "a.zarr", ref_images, dtype=dtype)
+def test_identical_sets(tmp_path, ref_images, dtype, write_btf):
+    p = write_btf(tmp_path / "a.zarr", ref_images, dtype=dtype)
     res = evaluate(p, p, progress=False)
     assert res["psnr_db"] == PSNR_CAP_DB and res["psnr_global_db"] == PSNR_CAP_DB
     assert res["psnr_linear_db"] == PSNR_CAP_DB
     assert res["ssim"] == pytest.approx(1.0, abs=1e-12)
 
 
-def test_known_noise_level(tmp_path, ref_images):
+def test_known_noise_level(tmp_path, ref_images, write_btf):
     # ±δ checkerboard in sRGB values (no clipping): per-image sRGB MSE = δ², PSNR = -20 log10 δ.
     delta = 0.02
     s_ref = srgb_encode(ref_images)
     sign = np.where((np.indices((8, 8)).sum(0) % 2)[None, :, :, None] == 0, 1.0, -1.0).astype(np.float32)
     s_test = s_ref + np.float32(delta) * sign
     assert s_test.min() > 0 and s_test.max() < 1
-    pa = _btf(tmp_path / "a.zarr", ref_images)
-    pb = _btf(tmp_path / "b.zarr", srgb_decode(s_test))
+    pa = write_btf(tmp_path / "a.zarr", ref_images)
+    pb = write_btf(tmp_path / "b.zarr", srgb_decode(s_test))
     res = evaluate(pa, pb, progress=False)
     assert res["psnr_db"] == pytest.approx(-20 * math.log10(delta), abs=0.01)
     assert res["psnr_global_db"] == pytest.approx(-20 * math.log10(delta), abs=0.01)
     # Linear offset: a constant +ε on every value gives linear PSNR = -20 log10 ε exactly.
     eps = 0.01
-    pc = _btf(tmp_path / "c.zarr", ref_images + np.float32(eps))
+    pc = write_btf(tmp_path / "c.zarr", ref_images + np.float32(eps))
     res = evaluate(pa, pc, progress=False)
     assert res["psnr_linear_db"] == pytest.approx(40.0, abs=1e-3)
     assert res["psnr_linear_global_db"] == pytest.approx(40.0, abs=1e-3)
     assert res["ssim"] < 1.0
 
 
-def test_breakdowns_add_up_and_worst_named(tmp_path, ref_images):
+def test_breakdowns_add_up_and_worst_named(tmp_path, ref_images, write_btf):
     rng = np.random.default_rng(2)
     test = ref_images * rng.uniform(0.9, 1.1, size=(6561, 1, 1, 1)).astype(np.float32)
     bad = 4321
     test[bad] = 0.0  # by far the worst image
-    pa, pb = _btf(tmp_path / "a.zarr", ref_images), _btf(tmp_path / "b.zarr", test)
+    pa, pb = write_btf(tmp_path / "a.zarr", ref_images), write_btf(tmp_path / "b.zarr", test)
     res = evaluate(pa, pb, progress=False, worst=5, chunk_mb=0.2)  # tiny chunks: many streamed runs
     n = 6561
     rows = res["by_elevation"]
@@ -152,37 +145,31 @@ def test_elevation_groups():
     assert elevation_group(ti, tv).tolist() == [0, 0, 1, 1, 2, 2, 2, 2]
 
 
-def test_mismatches_are_errors(tmp_path, ref_images):
-    pa = _btf(tmp_path / "a.zarr", ref_images, pixel_pitch_mm=0.1)
+def test_mismatches_are_errors(tmp_path, ref_images, write_btf):
+    pa = write_btf(tmp_path / "a.zarr", ref_images, pixel_pitch_mm=0.1)
     d2 = DIRS.copy()
     d2[100, 1] += 5.0
-    pb = _btf(tmp_path / "b.zarr", ref_images, d2, sampling="custom", pixel_pitch_mm=0.1)
+    pb = write_btf(tmp_path / "b.zarr", ref_images, d2, sampling="custom", pixel_pitch_mm=0.1)
     with pytest.raises(BtfscanError, match="directions differ.*image 100"):
         evaluate(pa, pb, progress=False)
-    pc = _btf(tmp_path / "c.zarr", ref_images[:, :7], pixel_pitch_mm=0.1)
+    pc = write_btf(tmp_path / "c.zarr", ref_images[:, :7], pixel_pitch_mm=0.1)
     with pytest.raises(BtfscanError, match="texel grid 7×8"):
         evaluate(pa, pc, progress=False)
-    pd = _btf(tmp_path / "d.zarr", ref_images, pixel_pitch_mm=0.2)
+    pd = write_btf(tmp_path / "d.zarr", ref_images, pixel_pitch_mm=0.2)
     with pytest.raises(BtfscanError, match="pixel pitch"):
         evaluate(pa, pd, progress=False)
-    pe = _btf(tmp_path / "e.zarr", ref_images[:81], DIRS[:81])
+    pe = write_btf(tmp_path / "e.zarr", ref_images[:81], DIRS[:81])
     with pytest.raises(BtfscanError, match="81 images"):
         evaluate(pa, pe, progress=False)
     with pytest.raises(BtfscanError, match="no such image set"):
         evaluate(pa, tmp_path / "missing.zarr", progress=False)
 
 
-def _run_cli(argv):
-    from btfscan import cli
-
-    return cli.main(argv)
-
-
-def test_cli_json_png_and_errors(tmp_path, ref_images, capsys):
-    pa = _btf(tmp_path / "a.zarr", ref_images)
-    pb = _btf(tmp_path / "b.zarr", ref_images * np.float32(0.8))
+def test_cli_json_png_and_errors(tmp_path, ref_images, capsys, write_btf, run_cli):
+    pa = write_btf(tmp_path / "a.zarr", ref_images)
+    pb = write_btf(tmp_path / "b.zarr", ref_images * np.float32(0.8))
     js, png = tmp_path / "r.json", tmp_path / "r.png"
-    rc = _run_cli(["evaluate", str(pa), str(pb), "--json", str(js), "--png", str(png), "--exposure", "1.5", "--worst", "3"])
+    rc = run_cli(["evaluate", str(pa), str(pb), "--json", str(js), "--png", str(png), "--exposure", "1.5", "--worst", "3"])
     assert rc == 0
     outs = capsys.readouterr().out
     assert "by elevation" in outs and "worst images" in outs
@@ -200,94 +187,14 @@ def test_cli_json_png_and_errors(tmp_path, ref_images, capsys):
     png2 = save_comparison_png(pa, pb, tmp_path / "s.png", indices=[0, 1])
     sheet = cv2.imread(str(png2))
     assert sheet is not None and sheet.shape[0] < img.shape[0]  # two rows instead of four + three worst
-    pc = _btf(tmp_path / "c.zarr", ref_images[:, :, :7])
-    assert _run_cli(["evaluate", str(pa), str(pc)]) == 2
-    assert _run_cli(["evaluate", str(pa), str(tmp_path / "nope.zarr")]) == 2
+    pc = write_btf(tmp_path / "c.zarr", ref_images[:, :, :7])
+    assert run_cli(["evaluate", str(pa), str(pc)]) == 1  # bad input data
+    assert run_cli(["evaluate", str(pa), str(tmp_path / "nope.zarr")]) == 1
 
 
-def test_quality_table_with_stand_in_stages(tmp_path, monkeypatch):
-    """The grid, caching and Markdown with stand-in stages whose errors are known analytically."""
-    from btfscan.evaluate import _quality
-
-    calls = {"ref": 0, "sparse": 0}
-
-    def write_reference(name, out_path, *, size, pitch_mm=0.0747, seed=0, progress=True):
-        calls["ref"] += 1
-        img = np.full((6561, size, size, 3), 0.2 if name == "dull" else 0.5, np.float32)
-        return _btf(out_path, img, pixel_pitch_mm=pitch_mm, provenance={"material": name})
-
-    def sparse_slices(source, out_path, *, size=None, progress=True):
-        calls["sparse"] += 1
-        out_path.mkdir()
-        (out_path / "source").write_text(f"{source} {size}")
-        return out_path
-
-    def reconstruct(slice_set_path, out_path, *, method="additive", extrapolation="linear", cosine=False, progress=True):
-        src, size = (slice_set_path / "source").read_text().split()
-        v, size = (0.2 if src == "dull" else 0.5), int(size)
-        off = {"good": 0.001, "bad": 0.1}[method]
-        return _btf(out_path, np.full((6561, size, size, 3), v + off, np.float32), pixel_pitch_mm=0.0747)
-
-    monkeypatch.setattr(
-        _quality,
-        "_stage_api",
-        lambda: (
-            (lambda: [("dull", "d"), ("bright", "b"), ("analytic", "a")], ("dull", "bright"), write_reference),
-            sparse_slices,
-            reconstruct,
-            {"good": object, "bad": object},
-        ),
-    )
-    kw = dict(size=8, work_dir=tmp_path / "work", progress=False, log=lambda s: None)
-    res = _quality.quality_table(**kw)
-    assert [(r["material"], r["method"]) for r in res["rows"]] == [
-        ("dull", "good"), ("dull", "bad"), ("bright", "good"), ("bright", "bad")
-    ]
-    for r in res["rows"]:
-        off = 0.001 if r["method"] == "good" else 0.1
-        assert r["psnr_linear_db"] == pytest.approx(-20 * math.log10(off), abs=1e-3)
-    assert calls == {"ref": 2, "sparse": 2}
-    _quality.quality_table(**kw, methods=["good"])  # cached references and slices are reused
-    assert calls == {"ref": 2, "sparse": 2}
-    with pytest.raises(BtfscanError, match="unknown method 'nope'"):
-        _quality.quality_table(**kw, methods=["nope"])
-    with pytest.raises(BtfscanError, match="unknown material"):
-        _quality.quality_table(**kw, materials=["wool"])
-    md = tmp_path / "quality.md"
-    _quality.write_markdown(res, md, command="btfscan quality-table --size 8")
-    text = md.read_text()
-    assert "`btfscan quality-table --size 8`" in text and "| dull | bad | no |" in text
-    assert "## Metrics" in text
-    # Updating replaces only the generated block.
-    md.write_text(text.replace("## Metrics", "## Metrics\n\nhand-written note"))
-    _quality.write_markdown({**res, "rows": res["rows"][:1]}, md, command="btfscan quality-table --size 9")
-    text = md.read_text()
-    assert "hand-written note" in text and "--size 9" in text and "--size 8" not in text
-    assert "| dull | bad |" not in text
-
-
-@pytest.mark.slow
-def test_quality_table_cli_end_to_end_lambertian(tmp_path):
-    """Real stages on an 8×8 Lambertian patch: with cosine handling and constant extrapolation every
-    method must reconstruct a Lambertian texel exactly (issue 5), without it the θ extrapolation errs."""
-    md, js = tmp_path / "q.md", tmp_path / "q.json"
-    argv = ["quality-table", "--materials", "lambert-white", "--methods", "additive", "--size", "8",
-            "--extrapolation", "constant", "--cosine", "both", "--work", str(tmp_path / "w"),
-            "--out", str(md), "--json", str(js)]
-    assert _run_cli(argv) == 0
-    rows = json.loads(js.read_text())["rows"]
-    by_cos = {r["cosine"]: r for r in rows}
-    assert set(by_cos) == {False, True}
-    assert by_cos[True]["psnr_linear_db"] > 60 and by_cos[True]["ssim"] > 0.999
-    assert by_cos[False]["psnr_linear_db"] < by_cos[True]["psnr_linear_db"] - 10
-    text = md.read_text()
-    assert "| lambert-white | additive | yes |" in text and "--cosine both" in text
-    assert not list((tmp_path / "w").glob("rec_*"))  # reconstructions removed once evaluated
-
-
-def test_streaming_reads_bounded_runs(tmp_path, ref_images):
+def test_streaming_reads_bounded_runs(tmp_path, ref_images, write_btf):
     """Images are read in runs of whole store chunks within the memory budget, never all at once."""
-    from btfscan.evaluate._evaluate import image_metrics
+    from btfscan.evaluate import image_metrics
 
     class Recording:
         def __init__(self, ds):
@@ -309,8 +216,8 @@ def test_streaming_reads_bounded_runs(tmp_path, ref_images):
 
             return Arr()
 
-    pa = _btf(tmp_path / "a.zarr", ref_images)
-    pb = _btf(tmp_path / "b.zarr", ref_images * np.float32(0.5))
+    pa = write_btf(tmp_path / "a.zarr", ref_images)
+    pb = write_btf(tmp_path / "b.zarr", ref_images * np.float32(0.5))
     ra, rb = Recording(open_imageset(pa)), Recording(open_imageset(pb))
     per_image_mb = 8 * 8 * 3 * 4 / 2**20
     got = image_metrics(ra, rb, chunk_mb=200 * per_image_mb, progress=False)

@@ -78,7 +78,7 @@ def test_png_clips_and_errors(tmp_path):
     out = export_utia(src, tmp_path / "utia", format="png", progress=False)
     back = open_imageset(import_utia(out, tmp_path / "b.zarr", progress=False))
     np.testing.assert_allclose(back.images[...].astype(np.float32), 1.0, atol=1e-3)  # clipped to white
-    with pytest.raises(BtfscanError, match="not empty"):
+    with pytest.raises(BtfscanError, match="exists"):
         export_utia(src, out, format="png", progress=False)
     export_utia(src, out, format="exr", overwrite=True, progress=False)
     assert not list(out.glob("*/*.png")) and len(list(out.glob("*/*.exr"))) == 3
@@ -97,18 +97,12 @@ def test_png_clips_and_errors(tmp_path):
         import_utia(out, tmp_path / "f.zarr", progress=False)
 
 
-def _run_cli_any(argv):
-    from btfscan import cli
-
-    return cli.main(argv)
-
-
-def test_cli_export_import(tmp_path):
+def test_cli_export_import(tmp_path, run_cli):
     d = btf_directions()[:10]
     imgs = _images(10)
     src = write_imageset(tmp_path / "a.zarr", imgs, d, kind="btf", sampling="custom")
-    assert _run_cli_any(["export", str(src), "--format", "utia-exr", "--out", str(tmp_path / "u")]) == 0
-    assert _run_cli_any(["import", str(tmp_path / "u"), "--out", str(tmp_path / "b.zarr")]) == 0
+    assert run_cli(["export", str(src), "--format", "utia-exr", "--out", str(tmp_path / "u")]) == 0
+    assert run_cli(["import", str(tmp_path / "u"), "--out", str(tmp_path / "b.zarr")]) == 0
     np.testing.assert_allclose(open_imageset(tmp_path / "b.zarr").images[...], open_imageset(src).images[...])
-    assert _run_cli_any(["import", str(tmp_path / "nope"), "--out", str(tmp_path / "c.zarr")]) == 2
-    assert _run_cli_any(["export", str(tmp_path / "nope.zarr"), "--format", "utia-png", "--out", str(tmp_path / "v")]) == 2
+    assert run_cli(["import", str(tmp_path / "nope"), "--out", str(tmp_path / "c.zarr")]) == 1
+    assert run_cli(["export", str(tmp_path / "nope.zarr"), "--format", "utia-png", "--out", str(tmp_path / "v")]) == 1

@@ -1,4 +1,4 @@
-"""Angles, the UTIA sampling and the rig slice geometry (SPEC §2, §3)."""
+"""Angles, the UTIA sampling and the rig slice geometry (docs/conventions.md)."""
 
 import numpy as np
 import pytest

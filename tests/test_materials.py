@@ -1,4 +1,4 @@
-"""Reference materials (issue 2 part 4): analytic cases, consistency of the
+"""Reference materials: analytic cases, consistency of the
 evaluation paths, the BTF effects (shadowing, non-reciprocity), tiling, CLI."""
 
 from __future__ import annotations
@@ -207,18 +207,17 @@ def test_seed_changes_texture_but_not_statistics():
     assert abs(a.mean() - b.mean()) < 0.25 * a.mean()
 
 
-def test_write_reference_and_cli_end_to_end(tmp_path, capsys):
-    from btfscan.cli import main
+def test_write_reference_and_cli_end_to_end(tmp_path, capsys, run_cli):
     from btfscan.io import open_imageset
 
-    assert main(["materials"]) == 0
+    assert run_cli(["materials"]) == 0
     listed = capsys.readouterr().out
     for n in REFERENCE_MATERIALS:
         assert f"* {n}" in listed
     assert "lambert-white" in listed
 
     out = tmp_path / "ref.zarr"
-    rc = main(["reference", "fabric38", "--size", "16", "--out", str(out), "--no-progress", "--pitch-mm", "0.05"])
+    rc = run_cli(["reference", "fabric38", "--size", "16", "--out", str(out), "--quiet", "--pitch-mm", "0.05"])
     assert rc == 0
     ds = open_imageset(out, kind="btf")
     assert ds.shape == (6561, 16, 16, 3) and ds.images.dtype == np.float16
@@ -230,7 +229,7 @@ def test_write_reference_and_cli_end_to_end(tmp_path, capsys):
         ev = m.evaluate(UTIA[[n]], size=16, pitch_mm=0.05)[0]
         np.testing.assert_allclose(ds.image(n), ev, rtol=2e-3, atol=2e-4)
 
-    assert main(["reference", "nosuch", "--size", "4", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert run_cli(["reference", "nosuch", "--size", "4", "--out", str(tmp_path / "x.zarr")]) == 1
     err = capsys.readouterr().err
     assert "unknown material" in err and "fabric03" in err
     assert not (tmp_path / "x.zarr").exists()

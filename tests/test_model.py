@@ -1,4 +1,4 @@
-"""The ``model`` reconstruction method (issue 5, item 2): fit, robustness, residual step."""
+"""The ``model`` reconstruction method: fit, robustness, residual step."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from btfscan import BtfscanError
 from btfscan.geometry import btf_directions, rig_slices
 from btfscan.reconstruct import METHODS, prepare, reconstruct_array
-from btfscan.reconstruct._model_core import PARAM_NAMES, evaluate_model, fit_model
-from btfscan.reconstruct._model_population import (
+from btfscan.reconstruct import PARAM_NAMES, evaluate_model, fit_model
+from btfscan.studies import (
     KINDS,
     evaluate_population,
     model_params_of,

@@ -11,28 +11,14 @@ import numpy as np
 import pytest
 import zarr
 
-from btfscan.cli import main
-from btfscan.process import ProcessSettings, process_capture
-from btfscan.process._accuracy import accuracy, error_budget, model_images
-from btfscan.simulate._gantry import GantrySettings, simulate
+from btfscan.studies import error_budget, model_images
+from btfscan.studies import process_accuracy as accuracy
 
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def processed(tmp_path_factory):
-    root = tmp_path_factory.mktemp("acc")
-    cap = root / "cap"
-    # 60 frames a turn (6° per frame) at 480×270: every selection rule applies, quickly
-    simulate("fabric38", cap, settings=GantrySettings(seconds_per_slice=4, fps=15, resolution=(480, 270),
-                                                      truth_size=8, seed=5, workers=2), progress=False)
-    out = process_capture(cap, root / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4,
-                                                                         plane_fit_size=48), progress=False)
-    return cap, out
-
-
-def test_processing_meets_the_direction_exposure_and_colour_targets(processed):
-    cap, out = processed
+def test_processing_meets_the_direction_exposure_and_colour_targets(processed_capture):
+    cap, out = processed_capture
     r = accuracy(cap, out)
     assert r["images"] == 240
     assert r["theta_v_rms_deg"] < 0.5 and r["phi_v_rms_deg"] < 0.5
@@ -41,17 +27,17 @@ def test_processing_meets_the_direction_exposure_and_colour_targets(processed):
     assert r["height_error_mm"] < 0.1  # a 480-px camera: one pixel is 0.2 mm on the sample
 
 
-def test_process_accuracy_cli_prints_the_metrics_and_the_budget(processed, capsys):
-    cap, out = processed
-    assert main(["process-accuracy", str(cap), "--slices", str(out), "--budget"]) == 0
+def test_process_accuracy_cli_prints_the_metrics_and_the_budget(processed_capture, capsys, run_cli):
+    cap, out = processed_capture
+    assert run_cli(["process-accuracy", str(cap), "--slices", str(out), "--budget"]) == 0
     text = capsys.readouterr().out
     r = json.loads(text[: text.rindex("}") + 1])
     assert set(r["error_budget"]) >= {"total", "geometry", "camera", "noise", "blur_sigma_px_median"}
     assert r["frames_per_slice"] == 60  # 4 s at 15 fps
 
 
-def test_error_budget_is_zero_for_the_rig_model_and_sees_the_camera(processed, tmp_path):
-    cap, out = processed
+def test_error_budget_is_zero_for_the_rig_model_and_sees_the_camera(processed_capture, tmp_path):
+    cap, out = processed_capture
     real = error_budget(cap, out)["rms"]
     # the simulated camera blurs and adds noise: it must show up, over the rig's own geometry error
     assert real["camera"] > 0.02 and real["noise"] > 0.005 and real["blur_sigma_px_median"] > 0.0
@@ -72,7 +58,7 @@ def test_error_budget_is_zero_for_the_rig_model_and_sees_the_camera(processed, t
 
 def test_area_resample_is_the_mean_over_each_reference_texel(tmp_path):
     from btfscan.io import write_imageset
-    from btfscan.process._accuracy import _area_resample
+    from btfscan.studies import area_resample
 
     rng = np.random.default_rng(0)
     img = rng.random((2, 30, 30, 3)).astype(np.float32)
@@ -82,22 +68,22 @@ def test_area_resample_is_the_mean_over_each_reference_texel(tmp_path):
     from btfscan.io import open_imageset
 
     ds = open_imageset(ds)
-    out = _area_resample(ds, 5, 0.6)  # 6×6 pixels per texel
+    out = area_resample(ds, 5, 0.6)  # 6×6 pixels per texel
     np.testing.assert_allclose(out, img.reshape(2, 5, 6, 5, 6, 3).mean(axis=(2, 4)), rtol=1e-5)
-    out = _area_resample(ds, 4, 0.5)  # the centre 20×20 pixels, 5×5 per texel
+    out = area_resample(ds, 4, 0.5)  # the centre 20×20 pixels, 5×5 per texel
     np.testing.assert_allclose(out, img[:, 5:25, 5:25].reshape(2, 4, 5, 4, 5, 3).mean(axis=(2, 4)), rtol=1e-5)
     with pytest.raises(Exception, match="whole crop pixels"):
-        _area_resample(ds, 4, 0.525)  # 21 pixels: the window starts mid-pixel
+        area_resample(ds, 4, 0.525)  # 21 pixels: the window starts mid-pixel
     with pytest.raises(Exception, match="larger than the processed crop"):
-        _area_resample(ds, 4, 1.0)
+        area_resample(ds, 4, 1.0)
 
 
-def test_end_to_end_compares_both_reconstructions_with_the_reference(processed, tmp_path, monkeypatch):
+def test_end_to_end_compares_both_reconstructions_with_the_reference(processed_capture, tmp_path, monkeypatch):
     from btfscan.io import open_imageset, write_imageset
     from btfscan.materials import get_material
-    from btfscan.process._accuracy import end_to_end
+    from btfscan.studies import end_to_end
 
-    cap, out = processed
+    cap, out = processed_capture
     r = end_to_end(cap, out, tmp_path / "area")
     p = end_to_end(cap, out, tmp_path / "point", texels="point")
     for x in (r, p):

@@ -145,7 +145,7 @@ def test_unreadable_and_truncated_videos(tmp_path):
 
 
 def test_window_weights_are_flat_with_an_exact_mean_at_any_phase():
-    from btfscan.process._frames import window_weights
+    from btfscan.process import window_weights
 
     for h in (1.0, 1.3, 2.0, 4.0, 8.0):
         for phase in (0.0, 0.13, 0.5, 0.77):
@@ -160,7 +160,7 @@ def test_window_weights_are_flat_with_an_exact_mean_at_any_phase():
 
 
 def test_grid_window_is_centred_on_the_target_azimuth():
-    from btfscan.process._frames import grid_window
+    from btfscan.process import grid_window
 
     rot = RotationModel(3.0, 0.4)
     for phi in (15.0, 100.1, 359.0):
@@ -181,7 +181,7 @@ def test_grid_window_is_centred_on_the_target_azimuth():
 
 
 def test_grid_window_wraps_into_the_second_pass_and_skips_unusable_frames():
-    from btfscan.process._frames import grid_window
+    from btfscan.process import grid_window
 
     rot = RotationModel(0.0, 0.4)  # 900 frames a turn, the video runs a little longer
     f, w = grid_window(rot, 0.2, 1.6, n_frames=910)  # at the start only half the window exists

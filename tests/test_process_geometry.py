@@ -21,8 +21,8 @@ from btfscan.process import (
     solve_pose,
     view_angles,
 )
-from btfscan.process._directions import light_angles, light_position, sample_frame_rotation
-from btfscan.process._synth import checkerboard_view, look_at_pose, noise_texture, render_board, to_srgb8
+from btfscan.process import light_angles, light_position, sample_frame_rotation
+from tests.helpers.synth import checkerboard_view, look_at_pose, noise_texture, render_board, to_srgb8
 from btfscan.geometry import SliceKind, SliceSpec
 
 K = np.array([[1500.0, 0, 400], [0, 1500.0, 225], [0, 0, 1]])
@@ -155,7 +155,7 @@ def test_cubic_warp_keeps_detail_that_bilinear_blurs():
     """Resampling a band-limited texture at random sub-pixel positions: bicubic stays close to
     the analytic values, bilinear low-passes them (the reason for the cubic default)."""
     from btfscan.process import ProcessSettings
-    from btfscan.process._register import warp
+    from btfscan.process import warp
 
     yy, xx = np.mgrid[0:128, 0:128].astype(np.float64)
     f = lambda x, y: np.sin(0.9 * x) * np.cos(0.7 * y) + 0.5 * np.sin(0.4 * x + 0.5 * y)  # noqa: E731
@@ -185,8 +185,7 @@ def test_projection_map_lattice_matches_the_exact_projection():
         assert fast.shape == exact.shape == (300, 300, 2) and fast.dtype == np.float32
         assert np.abs(fast - exact).max() < 1e-3
     # any smooth map (here the LED's irradiance over the crop) from its lattice
-    from btfscan.process._photometric import led_irradiance
-    from btfscan.process._register import from_lattice, lattice_nodes, texel_grid_mm
+    from btfscan.process import from_lattice, lattice_nodes, led_irradiance, texel_grid_mm
 
     x, y = texel_grid_mm(300, 0.0747)
     e = led_irradiance(np.stack([x, y, np.full_like(x, -0.2)], -1), np.array([0.0, 226.6, 105.6]), beam_deg=20.0)

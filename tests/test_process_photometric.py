@@ -15,8 +15,8 @@ from btfscan.process import (
     linearize,
     resample_azimuth,
 )
-from btfscan.process._photometric import black_ring_points, eval_surface, fit_surface
-from btfscan.process._synth import from_srgb8, to_srgb8
+from btfscan.process import black_ring_points, eval_surface, fit_surface
+from tests.helpers.synth import from_srgb8, to_srgb8
 
 
 def test_linearize_inverts_the_srgb_curve():
@@ -90,15 +90,14 @@ def test_colour_matrix_and_delta_e():
     assert colour.delta_E(lab[0], lab[1], method="CIE 2000") == pytest.approx(2.0425, abs=1e-4)
 
 
-def test_stage_cache_keys_and_atomicity(tmp_path, monkeypatch):
+def test_stage_cache_keys_and_atomicity(tmp_path):
     c = StageCache(tmp_path / "work")
     # another btfscan version computes its own results
-    from btfscan.process import _cache
+    from btfscan import __version__
 
     k0 = c.key("scan", {"reduce": 4})
-    monkeypatch.setattr(_cache, "__version__", "0.0.0-other")
-    assert c.key("scan", {"reduce": 4}) != k0
-    monkeypatch.undo()
+    assert c.key("scan", {"reduce": 4}, version=__version__) == k0  # the installed version by default
+    assert c.key("scan", {"reduce": 4}, version="0.0.0-other") != k0
     assert c.key("scan", {"reduce": 4}) == k0
     k1 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 4})
     k2 = c.key("scan", {"video": {"path": "a", "size": 1}, "reduce": 2})
@@ -116,7 +115,7 @@ def test_stage_cache_keys_and_atomicity(tmp_path, monkeypatch):
 def test_beam_model_removes_the_interpolation_bias():
     """A Gaussian LED beam is dome-shaped: interpolating from the ring alone overestimates K at the
     centre; dividing by the modelled irradiance first makes it exact."""
-    from btfscan.process._photometric import led_irradiance
+    from btfscan.process import led_irradiance
 
     pts = black_ring_points(18.0, 30.0, margin_mm=0.5)
     L = 250.0 * np.array([np.sin(np.radians(30)) * np.cos(1.0), np.sin(np.radians(30)) * np.sin(1.0),
@@ -138,7 +137,7 @@ def _flat_case(n=120, images=6, seed=3):
     """Images of one stationary texture × a fixed large-scale pattern of the sample × a gain and a
     smooth per-image trend (zero mean over the images, 1 at the centre): the texture-level
     effect of every texel seeing its own light and view directions."""
-    from btfscan.process._register import texel_grid_mm
+    from btfscan.process import texel_grid_mm
 
     rng = np.random.default_rng(seed)
     pitch = 0.1
@@ -159,7 +158,7 @@ def test_flat_fields_recover_and_remove_a_per_image_trend():
     from btfscan.process import block_log_means, fit_flat_fields, flat_field
 
     clean, seen, coef, x, y, scale = _flat_case()
-    from btfscan.process._register import texel_grid_mm
+    from btfscan.process import texel_grid_mm
 
     nb = 15
     bx, by = texel_grid_mm(nb, 2 * scale / nb)  # block centres

@@ -1,5 +1,5 @@
 """`btfscan process` end to end on a small synthetic capture in the documented format, the stage
-cache (resume, partial rerun), the report, and every bad-input case of issue 4."""
+cache (resume, partial rerun), the report, and every bad-input case a capture can have."""
 
 from __future__ import annotations
 
@@ -16,12 +16,10 @@ import tomli_w
 import zarr
 
 from btfscan import BtfscanError
-from btfscan.cli import main
 from btfscan.geometry import circular_difference
 from btfscan.io import open_imageset
-from btfscan.process import ProcessSettings, process_capture
-from btfscan.process import _pipeline
-from btfscan.process._synth import write_synthetic_capture
+from btfscan.process import FrameRegistrar, ProcessSettings, process_capture
+from tests.helpers.synth import write_synthetic_capture
 
 FRAMES = 60  # 6° per frame
 SETTINGS = ProcessSettings(window=1, plane_fit_size=48, plane_frames_per_slice=4)
@@ -84,24 +82,32 @@ def test_end_to_end_accuracy(processed):
     assert "Stage times" in html and "Colour chart" in html and "Flat fields" in html
 
 
-def test_cache_resumes_and_reruns_only_what_changed(processed, capture, monkeypatch):
+def _stage_results(out: Path) -> dict[str, tuple[int, int]]:
+    """{result folder in the stage cache ``<out>.work`` (``<stage>-<key>``): identity of its ``done``
+    mark}; a stage computed again writes its result anew (docs/processing.md)."""
+    marks = sorted(Path(str(out) + ".work").glob("*/done"))
+    return {m.parent.name: (m.stat().st_ino, m.stat().st_mtime_ns) for m in marks}
+
+
+def test_cache_resumes_and_reruns_only_what_changed(processed, capture):
     path, _, _ = processed
     root, _ = capture
-
-    def boom(*a, **k):
-        raise AssertionError("stage recomputed although cached")
-
     before = open_imageset(path).images[...]
-    monkeypatch.setattr(_pipeline, "scan_video", boom)
-    monkeypatch.setattr(_pipeline, "detect_border", boom)
-    monkeypatch.setattr(_pipeline, "fit_sample_plane", boom)
-    # same settings: everything from the cache, same result
-    process_capture(root, path, settings=SETTINGS, progress=False)
+    cached = _stage_results(path)
+    assert {k.split("-")[0] for k in cached} >= {"calibrate", "scan", "select", "plane", "slice"}
+    # same settings: every stage from the cache (none computed again, none new), same result
+    process_capture(root, path, settings=SETTINGS, progress=False, overwrite=True)
+    assert _stage_results(path) == cached
     assert np.array_equal(open_imageset(path).images[...], before)
     # a compensation setting: only the per-slice stage reruns (scan, selection, plane stay cached)
     import dataclasses
 
-    process_capture(root, path, settings=dataclasses.replace(SETTINGS, black_degree=0), progress=False)
+    process_capture(root, path, settings=dataclasses.replace(SETTINGS, black_degree=0), progress=False,
+                    overwrite=True)
+    after = _stage_results(path)
+    assert {k: after[k] for k in cached} == cached
+    new = set(after) - set(cached)
+    assert len(new) == 8 and {k.split("-")[0] for k in new} == {"slice"}
     assert not np.array_equal(open_imageset(path).images[...], before)
 
 
@@ -118,11 +124,11 @@ def test_slices_processed_in_parallel_give_the_same_slice_set(capture, tmp_path)
         process_capture(root, tmp_path / "x.zarr", settings=SETTINGS, progress=False, workers=0)
 
 
-def test_flat_fields_are_stored_and_only_the_write_stage_reruns(processed, capture, tmp_path, monkeypatch):
+def test_flat_fields_are_stored_and_only_the_write_stage_reruns(processed, capture, tmp_path):
     import dataclasses
 
     from btfscan.process import flat_field
-    from btfscan.process._register import texel_grid_mm
+    from btfscan.process import texel_grid_mm
 
     path, _, _ = processed
     root, _ = capture
@@ -130,13 +136,10 @@ def test_flat_fields_are_stored_and_only_the_write_stage_reruns(processed, captu
     for p in (on, off):  # the fixture's stage cache (other tests may rewrite its slice set)
         shutil.copytree(Path(str(path) + ".work"), Path(str(p) + ".work"))
 
-    def boom(*a, **k):
-        raise AssertionError("stage recomputed although cached")
-
-    monkeypatch.setattr(_pipeline, "detect_border", boom)
-    monkeypatch.setattr(_pipeline._FrameRegistrar, "__call__", boom)
+    cached = {p: _stage_results(p) for p in (on, off)}
     process_capture(root, on, settings=SETTINGS, progress=False)
     process_capture(root, off, settings=dataclasses.replace(SETTINGS, flatten=False, dtype="float32"), progress=False)
+    assert {p: _stage_results(p) for p in (on, off)} == cached  # every cached stage reused, none computed
     a, b = open_imageset(on), open_imageset(off)
     g_on, g_off = zarr.open_group(str(on), mode="r"), zarr.open_group(str(off), mode="r")
     assert "flat_field" not in g_off and b.provenance["flat_field_span_pct"] is None
@@ -163,13 +166,20 @@ def _copy(capture, tmp_path) -> Path:
     return dst
 
 
-def _run_fails(cap: Path, tmp_path, capsys, pattern: str) -> None:
-    out = tmp_path / "o.zarr"
-    rc = main(["process", str(cap), "--out", str(out), "--no-progress", "--window", "1"])
-    err = capsys.readouterr().err
-    assert rc != 0
-    assert re.search(pattern, err), err
-    assert not out.exists()
+@pytest.fixture
+def run_fails(run_cli, capsys):
+    """``run_fails(cap, tmp_path, pattern)``: ``btfscan process`` of ``cap`` fails with a message
+    matching ``pattern`` and leaves no output."""
+
+    def run(cap: Path, tmp_path, pattern: str) -> None:
+        out = tmp_path / "o.zarr"
+        rc = run_cli(["process", str(cap), "--out", str(out), "--quiet", "--window", "1"])
+        err = capsys.readouterr().err
+        assert rc != 0
+        assert re.search(pattern, err), err
+        assert not out.exists()
+
+    return run
 
 
 def _edit_rig(cap: Path, f) -> None:
@@ -190,40 +200,40 @@ def _write_video(path: Path, frames, fps=30):
     c.close()
 
 
-def test_missing_video(capture, tmp_path, capsys):
+def test_missing_video(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     (cap / "videos" / "axial_65_30.avi").unlink()
-    _run_fails(cap, tmp_path, capsys, r"slices\[1\]\.video.*axial_65_30\.avi.*does not exist")
+    run_fails(cap, tmp_path, r"slices\[1\]\.video.*axial_65_30\.avi.*does not exist")
 
 
-def test_extra_video(capture, tmp_path, capsys):
+def test_extra_video(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     shutil.copy(cap / "videos" / "axial_30_30.avi", cap / "videos" / "axial_30_30_retake.avi")
-    _run_fails(cap, tmp_path, capsys, r"axial_30_30_retake\.avi: video not listed in rig\.toml")
+    run_fails(cap, tmp_path, r"axial_30_30_retake\.avi: video not listed in rig\.toml")
 
 
-def test_unreadable_video(capture, tmp_path, capsys):
+def test_unreadable_video(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     (cap / "videos" / "diagonal_30_65.avi").write_bytes(b"\x00garbage" * 1000)
-    _run_fails(cap, tmp_path, capsys, r"diagonal_30_65\.avi: unreadable video")
+    run_fails(cap, tmp_path, r"diagonal_30_65\.avi: unreadable video")
 
 
-def test_truncated_video(capture, tmp_path, capsys):
+def test_truncated_video(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     v = cap / "videos" / "diagonal_65_65.avi"
     data = v.read_bytes()
     v.write_bytes(data[: int(len(data) * 0.6)])
-    _run_fails(cap, tmp_path, capsys, r"diagonal_65_65\.avi: .*(truncated|unreadable)")
+    run_fails(cap, tmp_path, r"diagonal_65_65\.avi: .*(truncated|unreadable)")
 
 
-def test_wrong_resolution_and_frame_rate(capture, tmp_path, capsys):
+def test_wrong_resolution_and_frame_rate(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
 
     def res(d):
         d["camera"]["resolution"] = [1280, 720]
 
     _edit_rig(cap, res)
-    _run_fails(cap, tmp_path, capsys, r"\.avi: slice \w+: video is 480×270, rig\.toml camera\.resolution says 1280×720")
+    run_fails(cap, tmp_path, r"\.avi: slice \w+: video is 480×270, rig\.toml camera\.resolution says 1280×720")
     cap2 = tmp_path / "cap2"
     shutil.copytree(capture[0], cap2)
 
@@ -231,10 +241,10 @@ def test_wrong_resolution_and_frame_rate(capture, tmp_path, capsys):
         d["camera"]["fps"] = 25.0
 
     _edit_rig(cap2, fps)
-    _run_fails(cap2, tmp_path, capsys, r"video runs at 30 fps, rig\.toml camera\.fps says 25")
+    run_fails(cap2, tmp_path, r"video runs at 30 fps, rig\.toml camera\.fps says 25")
 
 
-def test_rig_contradicting_the_videos(capture, tmp_path, capsys):
+def test_rig_contradicting_the_videos(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
 
     def drop(d):
@@ -242,27 +252,27 @@ def test_rig_contradicting_the_videos(capture, tmp_path, capsys):
 
     _edit_rig(cap, drop)
     # the eighth video is now an extra file, and a canonical slice is missing
-    _run_fails(cap, tmp_path, capsys, r"(video not listed in rig\.toml|missing canonical slice)")
+    run_fails(cap, tmp_path, r"(video not listed in rig\.toml|missing canonical slice)")
 
 
-def test_missing_targets(capture, tmp_path, capsys):
+def test_missing_targets(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     (cap / "targets" / "black.brdf").unlink()
-    _run_fails(cap, tmp_path, capsys, r"field 'black\.brdf'.*targets/black\.brdf.*does not exist")
+    run_fails(cap, tmp_path, r"field 'black\.brdf'.*targets/black\.brdf.*does not exist")
     cap2 = tmp_path / "cap2"
     shutil.copytree(capture[0], cap2)
     (cap2 / "targets" / "black.brdf").write_bytes(b"\0" * 100)
-    _run_fails(cap2, tmp_path, capsys, r"black\.brdf: expected a UTIA BRDF binary")
+    run_fails(cap2, tmp_path, r"black\.brdf: expected a UTIA BRDF binary")
 
 
-def test_frames_without_border(capture, tmp_path, capsys):
+def test_frames_without_border(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     grey = [np.full((270, 480, 3), 90 + 2 * (k in (20, 50)), np.uint8) for k in range(FRAMES)]
     _write_video(cap / "videos" / "axial_30_65.avi", grey)
-    _run_fails(cap, tmp_path, capsys, r"slice axial_30_65 .*frame \d+: the white border could not be found")
+    run_fails(cap, tmp_path, r"slice axial_30_65 .*frame \d+: the white border could not be found")
 
 
-def test_a_frame_without_border_is_replaced_by_a_neighbour(processed, capture, tmp_path, capsys):
+def test_a_frame_without_border_is_replaced_by_a_neighbour(processed, capture, tmp_path, capsys, run_cli):
     path0, _, _ = processed
     ds0 = open_imageset(path0)
     sl = [i for i, s in enumerate(ds0.slices) if s.name == "axial_30_65"][0]
@@ -282,7 +292,7 @@ def test_a_frame_without_border_is_replaced_by_a_neighbour(processed, capture, t
     frames[target] = f
     _write_video(path, frames)
     out = tmp_path / "o.zarr"
-    rc = main(["process", str(cap), "--out", str(out), "--no-progress", "--window", "1"])
+    rc = run_cli(["process", str(cap), "--out", str(out), "--quiet", "--window", "1"])
     err = capsys.readouterr().err
     assert rc == 0, err
     assert re.search(rf"warning: .*axial_30_65.*frame {target}\b.*using a neighbouring frame", err), err
@@ -291,11 +301,11 @@ def test_a_frame_without_border_is_replaced_by_a_neighbour(processed, capture, t
     assert target not in fr and (target - 1 in fr or target + 1 in fr)
 
 
-def test_frames_too_dark(capture, tmp_path, capsys):
+def test_frames_too_dark(capture, tmp_path, run_fails):
     cap = _copy(capture, tmp_path)
     dark = [np.full((270, 480, 3), 1, np.uint8) for k in range(FRAMES)]
     _write_video(cap / "videos" / "diagonal_30_30.avi", dark)
-    _run_fails(cap, tmp_path, capsys, r"slice diagonal_30_30 .*no usable frame for azimuth .*too dark")
+    run_fails(cap, tmp_path, r"slice diagonal_30_30 .*no usable frame for azimuth .*too dark")
 
 
 def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkeypatch):
@@ -307,7 +317,7 @@ def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkey
     def fail(*a, **k):
         raise BtfscanError("simulated failure while writing")
 
-    from btfscan.io._store import ImageSetWriter
+    from btfscan.io import ImageSetWriter
 
     monkeypatch.setattr(ImageSetWriter, "add_array", fail)
     with pytest.raises(BtfscanError, match="simulated failure"):
@@ -320,16 +330,16 @@ def test_interrupted_output_is_not_complete(processed, capture, tmp_path, monkey
 def test_grid_images_are_the_weighted_mean_of_the_frames_around_their_azimuth(capture, tmp_path, monkeypatch):
     import dataclasses
 
-    from btfscan.process._frames import RotationModel
+    from btfscan.process import RotationModel
 
     root, _ = capture
-    orig = _pipeline._FrameRegistrar.__call__
+    orig = FrameRegistrar.__call__
 
     def numbered(self, raw, rvec, tvec, spec, label, **kw):  # every frame's crop holds its index
         crop, *rest = orig(self, raw, rvec, tvec, spec, label, **kw)
         return (np.full_like(crop, float(label.rsplit(" ", 1)[1])), *rest)
 
-    monkeypatch.setattr(_pipeline._FrameRegistrar, "__call__", numbered)
+    monkeypatch.setattr(FrameRegistrar, "__call__", numbered)
     # ±12° at 6° per frame: the 3–4 frames within 2 frames of each grid azimuth
     out = process_capture(root, tmp_path / "s.zarr", progress=False,
                           settings=dataclasses.replace(SETTINGS, grid_average_deg=12.0, colour=False, dtype="float32"))

@@ -1,4 +1,4 @@
-"""Reconstruction methods, the registry front, streaming and the CLI (issue 2 part 6)."""
+"""Reconstruction methods, the registry front, streaming and the CLI."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from btfscan import BtfscanError
-from btfscan.cli import main
 from btfscan.geometry import angles_to_vectors, btf_directions, rig_slices
 from btfscan.io import open_imageset, write_imageset
 from btfscan.reconstruct import METHODS, get_method, prepare, reconstruct, reconstruct_array
@@ -218,7 +217,9 @@ def test_reconstruct_store_matches_array(tmp_path, method):
     assert ds.pixel_pitch_mm == 0.1 and ds.provenance["method"] == method
     np.testing.assert_array_equal(ds.directions, btf_directions())
     ref = reconstruct_array(x, directions=dirs, slice_index=idx, slices=SLICES, method=method, cosine=True)
-    np.testing.assert_allclose(ds.images[...], ref, rtol=2e-6, atol=1e-6)
+    # float32 products over 8-texel blocks against one product over the whole tile: BLAS may block the
+    # sums differently, a few tens of ulps
+    np.testing.assert_allclose(ds.images[...], ref, rtol=1e-5, atol=1e-6)
 
 
 def test_reconstruct_float16_default(tmp_path):
@@ -231,32 +232,33 @@ def test_reconstruct_float16_default(tmp_path):
 
 
 def test_reconstruct_on_local_cluster(tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed
+
     path, x, dirs, idx = _slice_store(tmp_path, 16, 16)
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as c:
         out = reconstruct(path, tmp_path / "btf.zarr", block=8, dtype="float32", progress=False,
                           scheduler=c.scheduler_address)
     ref = reconstruct_array(x, directions=dirs, slice_index=idx, slices=SLICES)
-    np.testing.assert_allclose(open_imageset(out).images[...], ref, rtol=2e-6, atol=1e-6)
+    np.testing.assert_allclose(open_imageset(out).images[...], ref, rtol=1e-5, atol=1e-6)
 
 
-def test_reconstruct_wrong_kind_of_store(tmp_path):
+def test_reconstruct_wrong_kind_of_store(tmp_path, run_cli):
     imgs = np.ones((2, 4, 4, 3), np.float32)
     bad = write_imageset(tmp_path / "btf.zarr", imgs, np.zeros((2, 4)), kind="btf", sampling="custom")
     with pytest.raises(BtfscanError, match="expected a 'slices' image set"):
         reconstruct(bad, tmp_path / "out.zarr", progress=False)
-    assert main(["reconstruct", str(bad), "--out", str(tmp_path / "out.zarr"), "--quiet"]) == 2
+    assert run_cli(["reconstruct", str(bad), "--out", str(tmp_path / "out.zarr"), "--quiet"]) == 1
     assert not (tmp_path / "out.zarr").exists()
 
 
-def test_cli_unknown_method(tmp_path, capsys):
+def test_cli_unknown_method(tmp_path, capsys, run_cli):
     path, *_ = _slice_store(tmp_path, 4, 4)
-    assert main(["reconstruct", str(path), "--out", str(tmp_path / "o.zarr"), "--method", "nope"]) == 2
+    assert run_cli(["reconstruct", str(path), "--out", str(tmp_path / "o.zarr"), "--method", "nope"]) == 2
     err = capsys.readouterr().err
     assert "unknown reconstruction method 'nope'" in err and "additive" in err
 
 
-def test_cli_end_to_end_16x16(tmp_path):
+def test_cli_end_to_end_16x16(tmp_path, run_cli):
     """btfscan sparse (from a dense BTF store) -> btfscan reconstruct, on a 16×16 patch."""
     rng = np.random.default_rng(5)
     albedo = rng.uniform(0.1, 0.9, (1, 16, 16, 3)).astype(np.float32)
@@ -264,10 +266,10 @@ def test_cli_end_to_end_16x16(tmp_path):
     dense = np.broadcast_to(albedo, (6561, 16, 16, 3))  # a texture that does not depend on direction
     ref = write_imageset(tmp_path / "ref.zarr", dense, t, kind="btf", sampling="utia81", pixel_pitch_mm=0.0747)
     s = tmp_path / "s.zarr"
-    assert main(["sparse", str(ref), "--out", str(s), "--quiet"]) == 0
+    assert run_cli(["sparse", str(ref), "--out", str(s), "--quiet"]) == 0
     assert open_imageset(s, kind="slices").shape == (240, 16, 16, 3)
     b = tmp_path / "b.zarr"
-    assert main(["reconstruct", str(s), "--out", str(b), "--block", "8", "--quiet"]) == 0
+    assert run_cli(["reconstruct", str(s), "--out", str(b), "--block", "8", "--quiet"]) == 0
     ds = open_imageset(b, kind="btf")
     assert ds.shape == (6561, 16, 16, 3) and ds.images.dtype == np.float16
     # both stages reproduce a constant exactly (rows sum to one); float16 storage remains
@@ -275,7 +277,7 @@ def test_cli_end_to_end_16x16(tmp_path):
 
 
 def test_float16_conversion_matches_numpy():
-    from btfscan.reconstruct._run import to_float16
+    from btfscan.reconstruct import to_float16
 
     rng = np.random.default_rng(2)
     a = np.concatenate([rng.normal(0, 50, (40, 333)), np.full((1, 333), 7e4), np.full((1, 333), 3e-8)]).astype(np.float32)
@@ -289,7 +291,7 @@ def test_float16_conversion_matches_numpy():
 def test_reconstruct_stores_method_maps(tmp_path):
     """A plug-in method's per-texel maps come back from every block and are stored whole."""
     from btfscan.reconstruct import Prepared, register_method
-    from btfscan.reconstruct._registry import METHODS as registry
+    from btfscan.reconstruct import METHODS as registry
 
     class MeanPrepared(Prepared):
         def __init__(self, s, t):

@@ -1,4 +1,4 @@
-"""The virtual gantry (issue 3): videos, truth vs pixels, and the imperfections measured back."""
+"""The virtual gantry: videos, truth vs pixels, and the imperfections measured back."""
 
 from __future__ import annotations
 
@@ -14,9 +14,18 @@ import pytest
 from btfscan.geometry import circular_difference
 from btfscan.io import load_capture, load_truth, read_utia_brdf, black_reference_brdf
 from btfscan.materials import get_material
-from btfscan.simulate._gantry import GantrySettings, make_rig, render_slice, simulate
-from btfscan.simulate._gantry_render import SliceRenderer, decode_response
-from btfscan.simulate._gantry_scene import build_scene, camera_pose, irradiance, light_position
+from btfscan.simulate import (
+    GantrySettings,
+    SliceRenderer,
+    build_scene,
+    camera_pose,
+    decode_response,
+    irradiance,
+    light_position,
+    make_rig,
+    render_slice,
+    simulate,
+)
 
 
 @pytest.fixture(scope="module")
@@ -290,14 +299,14 @@ def test_cli_refuses_bad_arguments(tmp_path):
     assert res.returncode == 2 and "WIDTHxHEIGHT" in res.stderr
     res = subprocess.run([sys.executable, "-m", "btfscan", "simulate", "no-such-material", "--out",
                           str(tmp_path / "c"), "--quiet"], capture_output=True, text=True)
-    assert res.returncode == 2 and "no-such-material" in res.stderr
+    assert res.returncode == 1 and "no-such-material" in res.stderr
     assert not (tmp_path / "c").exists() and not (tmp_path / "c.partial").exists()
 
 
 def test_yuv_planes_match_ffmpeg_conversion():
     """The JFIF YCbCr 4:2:0 planes handed to the encoder equal FFmpeg's own rgb24 -> yuvj420p
     conversion (luma to rounding; chroma on a smooth image, where its filter does not matter)."""
-    from btfscan.simulate._gantry_render import rgb_to_yuvj420
+    from btfscan.simulate import rgb_to_yuvj420
 
     rng = np.random.default_rng(5)
     img = cv2.GaussianBlur(rng.integers(0, 256, (72, 128, 3), dtype=np.uint8), (0, 0), 4)

@@ -1,4 +1,4 @@
-"""Sparse slice sets (`btfscan sparse`, issue 2 part 5)."""
+"""Sparse slice sets (`btfscan sparse`)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from btfscan import BtfscanError
-from btfscan.cli import main
 from btfscan.geometry import btf_directions, rig_slices, utia81
 from btfscan.io import open_imageset, write_imageset
 from btfscan.simulate import btf_interpolation_map, choose_azimuths, direction_weights, sparse_slices
@@ -137,16 +136,14 @@ def test_sparse_from_btf_store(tmp_path):
 
 
 def test_sparse_from_material_name(tmp_path):
-    pytest.importorskip("btfscan.materials")
     out = sparse_slices("lambert-white", tmp_path / "s.zarr", size=4, progress=False)
     ds = open_imageset(out, kind="slices")
     np.testing.assert_allclose(ds.images[...], np.cos(np.radians(ds.directions[:, 0]))[:, None, None, None]
                                * np.ones((1, 4, 4, 3)), rtol=1e-5)
 
 
-def test_sparse_bad_inputs(tmp_path, capsys):
-    pytest.importorskip("btfscan.materials")
-    assert main(["sparse", "no-such-material", "--out", str(tmp_path / "s.zarr"), "--size", "4"]) == 2
+def test_sparse_bad_inputs(tmp_path, capsys, run_cli):
+    assert run_cli(["sparse", "no-such-material", "--out", str(tmp_path / "s.zarr"), "--size", "4"]) == 1
     assert "unknown material" in capsys.readouterr().err
     bad = write_imageset(tmp_path / "s0.zarr", np.ones((2, 4, 4, 3), np.float32), np.zeros((2, 4)), kind="slices",
                          sampling="slices", slice_index=[0, 1], slices=rig_slices()[:2])
@@ -154,9 +151,9 @@ def test_sparse_bad_inputs(tmp_path, capsys):
         sparse_slices(bad, tmp_path / "s.zarr", progress=False)
     custom = write_imageset(tmp_path / "c.zarr", np.ones((2, 4, 4, 3), np.float32), np.zeros((2, 4)), kind="btf",
                             sampling="custom")
-    assert main(["sparse", str(custom), "--out", str(tmp_path / "s.zarr")]) == 2
+    assert run_cli(["sparse", str(custom), "--out", str(tmp_path / "s.zarr")]) == 1
     assert "UTIA 81×81" in capsys.readouterr().err
-    assert main(["sparse", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "s.zarr")]) == 2
+    assert run_cli(["sparse", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "s.zarr")]) == 1
     assert not (tmp_path / "s.zarr").exists()
 
 

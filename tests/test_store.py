@@ -1,4 +1,4 @@
-"""The image-set store (SPEC §6): round trips, interrupted writes, bad input."""
+"""The image-set store (docs/conventions.md): round trips, interrupted writes, bad input."""
 
 import json
 from pathlib import Path
@@ -94,7 +94,10 @@ def test_interrupted_write_is_not_complete(tmp_path):
 def test_overwrite_replaces_previous_complete_store(tmp_path):
     path = tmp_path / "o.zarr"
     write_imageset(path, np.ones((4, 2, 2, 3)), _dirs(4), kind="btf", sampling="custom")
-    write_imageset(path, np.full((5, 2, 2, 3), 2.0), _dirs(5), kind="btf", sampling="custom")
+    with pytest.raises(BtfscanError, match="exists"):
+        write_imageset(path, np.full((5, 2, 2, 3), 2.0), _dirs(5), kind="btf", sampling="custom")
+    assert open_imageset(path).n_images == 4
+    write_imageset(path, np.full((5, 2, 2, 3), 2.0), _dirs(5), kind="btf", sampling="custom", overwrite=True)
     assert open_imageset(path).n_images == 5
 
 

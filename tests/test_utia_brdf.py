@@ -5,7 +5,8 @@ import pytest
 
 from btfscan import BtfscanError
 from btfscan.io import UtiaBrdf, black_reference_brdf, read_utia_brdf, write_utia_brdf
-from btfscan.io._utia_brdf import N_BYTES, SHAPE
+from btfscan.io import UTIA_BRDF_BYTES as N_BYTES
+from btfscan.io import UTIA_BRDF_SHAPE as SHAPE
 
 
 def _random_table(seed=0):

@@ -3,7 +3,7 @@
 Implements Filip, Vávra & Krupička, "A Portable Setup for Fast Material
 Appearance Acquisition", UTIA research report 2342 (2014).
 
-Subpackages follow the data through the pipeline (see ``SPEC.md`` §1):
+Subpackages follow the data through the pipeline (conventions: ``docs/conventions.md``):
 
 - :mod:`btfscan.geometry`    angles, the UTIA sampling, rig slice geometry
 - :mod:`btfscan.materials`   procedural reference materials (micro-geometry)
@@ -14,7 +14,7 @@ Subpackages follow the data through the pipeline (see ``SPEC.md`` §1):
 - :mod:`btfscan.evaluate`    quality metrics and reports
 """
 
-from btfscan._errors import BtfscanError
+from btfscan._errors import BtfscanError, UsageError
 
 __version__ = "0.1.0"
-__all__ = ["BtfscanError", "__version__"]
+__all__ = ["BtfscanError", "UsageError", "__version__"]

@@ -1,6 +1,7 @@
-"""Quality metrics and reports: PSNR/SSIM between BTFs, the quality table, contact sheets.
+"""Quality metrics and reports: PSNR/SSIM between BTFs, contact sheets (the quality table over all
+materials and methods is a study: :func:`btfscan.studies.quality_table`).
 
-Issue 2 part 7 and the paper's §V (Fig. 6: PSNR, SSIM of a reconstruction from 240 sparse
+After the paper's §V (Fig. 6: PSNR, SSIM of a reconstruction from 240 sparse
 reference images against the full reference). Comparisons are on sRGB-encoded values of
 ``clip(value × exposure, 0, 1)``; ``psnr_linear_db`` is on raw linear values. See
 :mod:`btfscan.evaluate._evaluate` and ``docs/quality.md``.
@@ -19,14 +20,18 @@ from btfscan.evaluate._evaluate import (
     elevation_group,
     evaluate,
     format_report,
+    image_metrics,
     summarize,
     write_json,
 )
 from btfscan.evaluate._metrics import PSNR_CAP_DB, image_errors, psnr_from_mse, srgb_decode, srgb_encode
-from btfscan.evaluate._quality import markdown_table, quality_table, write_markdown
 from btfscan.evaluate._render import contact_sheet, save_comparison_png
+from btfscan.evaluate._perceptual import flip_error, flip_map, rendering_metrics
 
 __all__ = [
+    "flip_error",
+    "flip_map",
+    "rendering_metrics",
     "GROUPS",
     "PSNR_CAP_DB",
     "check_compatible",
@@ -35,13 +40,11 @@ __all__ = [
     "evaluate",
     "format_report",
     "image_errors",
-    "markdown_table",
+    "image_metrics",
     "psnr_from_mse",
-    "quality_table",
     "save_comparison_png",
     "srgb_decode",
     "srgb_encode",
     "summarize",
     "write_json",
-    "write_markdown",
 ]

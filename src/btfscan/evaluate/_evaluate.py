@@ -1,4 +1,4 @@
-"""Comparing two BTFs: PSNR and SSIM over all images (issue 2 part 7; paper §V, Fig. 6).
+"""Comparing two BTFs: PSNR and SSIM over all images (paper §V, Fig. 6).
 
 What is compared
     Both image sets must have the same directions (row by row, degrees, within
@@ -13,8 +13,8 @@ sRGB values (``psnr_db``, ``ssim``, ``psnr_global_db``)
     (7×7 uniform window) computed per image.
 
 Linear values (``psnr_linear_db``)
-    PSNR of the raw stored values (no exposure, no clipping), peak 1: the
-    comparison issue 5 uses.
+    PSNR of the raw stored values (no exposure, no clipping), peak 1: what the
+    method comparison (``btfscan compare-methods``, docs/model.md) uses.
 
 Averages
     The top-level ``psnr_db`` and ``psnr_linear_db`` are the **mean over images

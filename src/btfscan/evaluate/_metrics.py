@@ -1,4 +1,4 @@
-"""Per-image error kernels: sRGB encoding, MSE and a batched SSIM (issue 2 part 7).
+"""Per-image error kernels: sRGB encoding, MSE and a batched SSIM (paper §V).
 
 The SSIM here is the one of :func:`skimage.metrics.structural_similarity` with
 its defaults (7×7 uniform window, sample covariance, K1 = 0.01, K2 = 0.03,
@@ -17,31 +17,20 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from btfscan.colour import (  # noqa: F401  (srgb_decode/srgb_encode re-exported by btfscan.evaluate)
+    SRGB_GAMMA,
+    SRGB_LINEAR_BREAK,
+    SRGB_OFFSET,
+    SRGB_SCALE,
+    SRGB_SLOPE,
+    srgb_decode,
+    srgb_encode,
+)
+
 #: skimage's default window for uniform weights.
 SSIM_WIN = 7
 SSIM_K1 = 0.01
 SSIM_K2 = 0.03
-
-
-def srgb_encode(linear: ArrayLike, *, exposure: float = 1.0) -> NDArray[np.float32]:
-    """sRGB OETF (IEC 61966-2-1) of ``linear × exposure`` clipped to [0, 1].
-
-    >>> [round(float(v), 4) for v in srgb_encode([0.0, 0.0031308, 0.18, 1.0, 2.0])]
-    [0.0, 0.0404, 0.4614, 1.0, 1.0]
-    """
-    x = np.clip(np.asarray(linear, dtype=np.float64) * float(exposure), 0.0, 1.0)
-    v = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-    return np.clip(v, 0.0, 1.0).astype(np.float32)
-
-
-def srgb_decode(encoded: ArrayLike) -> NDArray[np.float32]:
-    """Inverse sRGB OETF: encoded values in [0, 1] to linear values.
-
-    >>> abs(float(srgb_decode(srgb_encode(0.3))) - 0.3) < 1e-6
-    True
-    """
-    v = np.asarray(encoded, dtype=np.float64)
-    return np.where(v <= 0.04045, v / 12.92, np.power((v + 0.055) / 1.055, 2.4)).astype(np.float32)
 
 
 @numba.njit(cache=True, inline="always")
@@ -51,9 +40,10 @@ def _srgb1(v: float, exposure: float) -> float:
         return 0.0
     if x >= 1.0:
         return 1.0
-    if x <= 0.0031308:
-        return 12.92 * x
-    return 1.055 * x ** (1.0 / 2.4) - 0.055
+    # the curve of btfscan.colour, inlined for the fused kernel (its constants are compile-time globals)
+    if x <= SRGB_LINEAR_BREAK:
+        return SRGB_SLOPE * x
+    return SRGB_SCALE * x ** (1.0 / SRGB_GAMMA) - SRGB_OFFSET
 
 
 @numba.njit(cache=True)
@@ -204,10 +194,9 @@ def _half_lut(exposure: float) -> np.ndarray:
     lut = _LUT_CACHE.get(exposure)
     if lut is None:
         with np.errstate(over="ignore", invalid="ignore"):
-            x = np.clip(np.where(np.isnan(_HALF_LIN), 0.0, _HALF_LIN) * exposure, 0.0, 1.0)
-            lut = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-        lut = np.clip(lut, 0.0, 1.0)
-        lut[x >= 1.0] = 1.0  # as the float32 kernel
+            v = np.where(np.isnan(_HALF_LIN), 0.0, _HALF_LIN)
+            lut = srgb_encode(v, exposure=exposure, dtype=np.float64)
+            lut[v * exposure >= 1.0] = 1.0  # as the float32 kernel
         lut[np.isnan(_HALF_LIN)] = np.nan
         if len(_LUT_CACHE) > 8:
             _LUT_CACHE.clear()

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from btfscan._errors import BtfscanError
-from btfscan.evaluate._metrics import srgb_encode
+from btfscan.colour import srgb_encode
 
 #: Directions shown when none are chosen (if the sampling has them), besides the worst images.
 DEFAULT_DIRECTIONS: tuple[tuple[float, float, float, float], ...] = (

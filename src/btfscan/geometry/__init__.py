@@ -1,4 +1,4 @@
-"""Angles, samplings and rig geometry shared by every stage (SPEC §2, §3).
+"""Angles, samplings and rig geometry shared by every stage (``docs/conventions.md``).
 
 Conventions: θ is the elevation from the surface normal +z, φ the azimuth
 counter-clockwise from +x; both light and view directions point away from the
@@ -24,6 +24,7 @@ from btfscan.geometry._rig import (
     SliceSpec,
     rig_slices,
     DEFAULT_ARM_OFFSET_DEG,
+    DEFAULT_PITCH_MM,
     MEASURED_ELEVATIONS_DEG,
 )
 
@@ -42,5 +43,6 @@ __all__ = [
     "SliceSpec",
     "rig_slices",
     "DEFAULT_ARM_OFFSET_DEG",
+    "DEFAULT_PITCH_MM",
     "MEASURED_ELEVATIONS_DEG",
 ]

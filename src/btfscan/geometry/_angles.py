@@ -59,7 +59,7 @@ def vectors_to_angles(v: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.flo
 
 
 def subspace_coordinates(phi_i: ArrayLike, phi_v: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Subspace coordinates u = φi − φv and w = φi + φv, both mod 360 (SPEC §2).
+    """Subspace coordinates u = φi − φv and w = φi + φv, both mod 360 (paper §III, Fig. 1-b).
 
     u = 180° is the plane of specular reflection.
 

@@ -1,4 +1,4 @@
-"""Slice geometry of the gantry (SPEC §3; paper §IV-A, IV-C).
+"""Slice geometry of the gantry (paper §IV-A, IV-C; ``docs/conventions.md``).
 
 An axial slice s_A turns both arms together: φi = φv + α (u = α constant).
 A diagonal slice s_D turns them in opposite directions: φi = 360° + α − φv
@@ -20,8 +20,11 @@ from btfscan.geometry._angles import wrap_degrees
 #: study") measures its effect: 90° (quality plateau 30–90°, falling beyond 105°).
 DEFAULT_ARM_OFFSET_DEG: float = 90.0
 
-#: Nominal light (L1, L2) and camera (C1, C2) elevations of the rig.
+#: Nominal light (L1, L2) and camera (C1, C2) elevations of the rig (paper §IV-A).
 MEASURED_ELEVATIONS_DEG: tuple[float, float] = (30.0, 65.0)
+
+#: Texel pitch of the rectified sample crop: 340 DPI, 0.0747 mm (paper §IV-C).
+DEFAULT_PITCH_MM: float = 0.0747
 
 
 class SliceKind(str, enum.Enum):

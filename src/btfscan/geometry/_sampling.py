@@ -1,4 +1,4 @@
-"""The UTIA/Bonn 81-direction hemisphere sampling (SPEC §2)."""
+"""The UTIA/Bonn 81-direction hemisphere sampling (``docs/conventions.md``)."""
 
 from __future__ import annotations
 

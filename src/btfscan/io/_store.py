@@ -1,14 +1,15 @@
-"""The image-set store: a Zarr v3 group for slice sets and BTFs (SPEC §6).
+"""The image-set store: a Zarr v3 group for slice sets and BTFs (``docs/conventions.md``, "Image sets").
 
 Writes go to ``<name>.partial`` with the attribute ``complete = false``; only
 :meth:`ImageSetWriter.close` marks the store complete and renames it into
 place, so an interrupted write can never be opened as a finished dataset.
+An existing store at the target name is replaced only with ``overwrite=True``
+and only when btfscan wrote it (:mod:`btfscan.io._outputs`).
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,12 @@ from numpy.typing import ArrayLike, NDArray
 from btfscan import __version__
 from btfscan._errors import BtfscanError
 from btfscan.geometry import SliceSpec, circular_difference
+from btfscan.io._outputs import PARTIAL_SUFFIX, commit_output, prepare_output
 
 FORMAT_NAME = "btfscan-imageset"
 FORMAT_VERSION = 1
 KINDS = ("btf", "slices")
 SAMPLINGS = ("utia81", "slices", "custom")
-PARTIAL_SUFFIX = ".partial"
 
 
 def _default_chunks(n: int, h: int, w: int, kind: str) -> tuple[int, int, int, int]:
@@ -143,7 +144,7 @@ class ImageSet:
     @property
     def slices(self) -> list[SliceSpec]:
         """Per slice (index 0–7 of ``slice_index``) its kind and nominal elevations."""
-        return [SliceSpec.from_dict(d) for d in self.attrs.get("slices", [])]
+        return _parse_slices(self.path, self.attrs.get("slices", []))
 
     def __repr__(self) -> str:
         return f"ImageSet({str(self.path)!r}, kind={self.kind!r}, sampling={self.sampling!r}, shape={self.shape})"
@@ -153,7 +154,14 @@ class ImageSet:
         """Image ``n`` as float32 (H, W, 3)."""
         if not -self.n_images <= n < self.n_images:
             raise BtfscanError(f"{self.path}: image index {n} out of range 0..{self.n_images - 1}")
-        return np.asarray(self.images[n], dtype=np.float32)
+        return self._read((n,))
+
+    def _read(self, sel: tuple) -> NDArray[np.float32]:
+        try:
+            return np.asarray(self.images[sel], dtype=np.float32)
+        except Exception as exc:  # a damaged chunk: zarr and its codecs raise several types
+            raise BtfscanError(f"{self.path}: array 'images' unreadable at {sel} "
+                               f"({type(exc).__name__}: {exc}); write the image set again") from None
 
     def index_of(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, *, tol: float = 1e-3) -> int:
         """Index of the image with exactly these directions (degrees; azimuth ignored at θ = 0)."""
@@ -176,7 +184,18 @@ class ImageSet:
 
     def texels(self, rows: slice, cols: slice) -> NDArray[np.float32]:
         """All images of a block of texels: float32 (N, h, w, 3)."""
-        return np.asarray(self.images[:, rows, cols, :], dtype=np.float32)
+        return self._read((slice(None), rows, cols, slice(None)))
+
+    def sample(self, image_index: ArrayLike, rows: ArrayLike, cols: ArrayLike) -> NDArray[np.float32]:
+        """Values (..., 3) float32 at integer index arrays of equal shape (image, texel row, texel column).
+
+        The BTF access protocol of the renderer (``docs/rendering.md``); the images are read into
+        memory (float16) on the first call.
+        """
+        dense = getattr(self, "_dense", None)
+        if dense is None:
+            dense = self._dense = np.asarray(self.images[...], dtype=np.float16)
+        return dense[np.asarray(image_index), np.asarray(rows), np.asarray(cols)].astype(np.float32)
 
     def to_dask(self, chunks: Any = None):
         """The images as a lazy dask array (N, H, W, 3)."""
@@ -193,9 +212,10 @@ class ImageSetWriter:
     ``.partial`` folder, which :func:`open_imageset` refuses.
     """
 
-    def __init__(self, path: Path, group: zarr.Group):
+    def __init__(self, path: Path, group: zarr.Group, *, overwrite: bool = False):
         self.path = path
         self.partial_path = Path(str(path) + PARTIAL_SUFFIX)
+        self._overwrite = bool(overwrite)
         self._group = group
         self.images: zarr.Array = group["images"]  # type: ignore[assignment]
         self.closed = False
@@ -234,10 +254,9 @@ class ImageSetWriter:
         """Mark complete and move into place; returns the final path."""
         if self.closed:
             return self.path
+        self._group.attrs["images_chunks"] = _count_chunks(self.partial_path / "images")
         self._group.attrs["complete"] = True
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        os.replace(self.partial_path, self.path)
+        commit_output(self.partial_path, self.path, force=self._overwrite, kind="imageset")
         self.closed = True
         return self.path
 
@@ -278,8 +297,14 @@ def create_imageset(
     chunks: tuple[int, int, int, int] | None = None,
     compression: str = "auto",
     extra_attrs: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> ImageSetWriter:
-    """Start writing an image set; any stale ``.partial`` of the same name is removed."""
+    """Start writing an image set; any stale ``.partial`` of the same name is removed.
+
+    An existing store at ``path`` is refused unless ``overwrite`` is true, and even
+    then only a btfscan image set is replaced (never a foreign folder or a file);
+    see ``docs/conventions.md``, "Outputs".
+    """
     p = _check_path(path)
     codecs = _compressors(compression, kind)
     if kind not in KINDS:
@@ -302,10 +327,7 @@ def create_imageset(
             raise BtfscanError(f"slice_index must have one entry per image ({n}), got shape {si.shape}")
         if slices is not None and (si.min(initial=0) < 0 or si.max(initial=0) >= len(slices)):
             raise BtfscanError(f"slice_index values must lie in 0..{len(slices) - 1}")
-    partial = Path(str(p) + PARTIAL_SUFFIX)
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.parent.mkdir(parents=True, exist_ok=True)
+    partial = prepare_output(p, force=overwrite, kind="imageset")
     group = zarr.open_group(str(partial), mode="w", zarr_format=3)
     attrs: dict[str, Any] = {
         "format": FORMAT_NAME,
@@ -334,7 +356,7 @@ def create_imageset(
     if slice_index is not None:
         s = group.create_array("slice_index", shape=(n,), dtype=np.int8)
         s[...] = np.asarray(slice_index, dtype=np.int8)
-    return ImageSetWriter(p, group)
+    return ImageSetWriter(p, group, overwrite=overwrite)
 
 
 def write_imageset(path: str | os.PathLike, images: ArrayLike, directions: ArrayLike, **kwargs: Any) -> Path:
@@ -365,11 +387,39 @@ def open_imageset(path: str | os.PathLike, *, kind: str | None = None) -> ImageS
         group = zarr.open_group(str(p), mode="r")
     except Exception as exc:  # zarr raises several types for non-stores
         raise BtfscanError(f"{p}: not a Zarr group ({type(exc).__name__}: {exc})") from None
+    try:
+        return _open_checked(p, group, kind)
+    except BtfscanError:
+        raise
+    except Exception as exc:  # damaged metadata of an array: zarr raises several types
+        raise BtfscanError(f"{p}: damaged image set ({type(exc).__name__}: {exc}); write it again") from None
+
+
+def _count_chunks(folder: Path) -> int:
+    """Chunk files of a Zarr v3 array folder (its ``zarr.json`` excluded)."""
+    return sum(len([f for f in files if f != "zarr.json"]) for _, _, files in os.walk(folder))
+
+
+def _parse_slices(path: Path, slices: Any) -> list[SliceSpec]:
+    try:
+        return [SliceSpec.from_dict(d) for d in slices]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BtfscanError(f"{path}: attribute 'slices' is malformed ({type(exc).__name__}: {exc}); expected "
+                           "a list of {kind, theta_i, theta_v, arm_offset}") from None
+
+
+def _open_checked(p: Path, group: zarr.Group, kind: str | None) -> ImageSet:
     attrs = dict(group.attrs)
     if attrs.get("format") != FORMAT_NAME:
         raise BtfscanError(f"{p}: not a btfscan image set (attribute 'format' is {attrs.get('format')!r})")
     if not attrs.get("complete", False):
         raise BtfscanError(f"{p}: incomplete image set (its write was interrupted); write it again")
+    if attrs.get("layout") == "factorised-svd":  # a compressed BTF (btfscan.io._factorised)
+        from btfscan.io._factorised import open_factorised
+
+        if kind is not None and kind != "btf":
+            raise BtfscanError(f"{p}: expected a {kind!r} image set, this one is a factorised BTF")
+        return open_factorised(p, group)  # type: ignore[return-value]
     for name in ("images", "directions"):
         if name not in group:
             raise BtfscanError(f"{p}: missing array '{name}'")
@@ -390,4 +440,18 @@ def open_imageset(path: str | os.PathLike, *, kind: str | None = None) -> ImageS
         raise BtfscanError(f"{p}: expected a {kind!r} image set, this one is {attrs['kind']!r}")
     if attrs["kind"] == "slices" and ("slice_index" not in group or "slices" not in attrs):
         raise BtfscanError(f"{p}: a slice set needs 'slice_index' and the 'slices' attribute")
-    return ImageSet(p, group)
+    if images.dtype.kind != "f":
+        raise BtfscanError(f"{p}: 'images' has dtype {images.dtype}, expected float16 or float32")
+    expected = attrs.get("images_chunks")
+    if expected is not None and _count_chunks(p / "images") != expected:
+        raise BtfscanError(f"{p}: 'images' has {_count_chunks(p / 'images')} chunk files, its write left "
+                           f"{expected}: the image set was damaged after it was written; write it again")
+    ds = ImageSet(p, group)
+    if not np.isfinite(ds.directions).all():
+        bad = int(np.nonzero(~np.isfinite(ds.directions).all(axis=1))[0][0])
+        raise BtfscanError(f"{p}: 'directions' row {bad} is not finite ({ds.directions[bad].tolist()})")
+    if ds.slice_index is not None and attrs["kind"] == "slices":
+        n_sl = len(_parse_slices(p, attrs.get("slices", [])))
+        if ds.slice_index.size and (ds.slice_index.min() < 0 or ds.slice_index.max() >= n_sl):
+            raise BtfscanError(f"{p}: 'slice_index' values must lie in 0..{n_sl - 1} (the 'slices' attribute)")
+    return ds

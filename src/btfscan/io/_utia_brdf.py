@@ -1,9 +1,9 @@
-"""The UTIA BRDF database binary (SPEC §6): the black reference material B of paper Eq. (1).
+"""The UTIA BRDF database binary (docs/capture-format.md): the black reference material B of paper Eq. (1).
 
 Layout: raw little-endian float64, no header, 3 colour planes (R, G, B) × 6 light elevations
 θi ∈ {0, 15, …, 75} × 48 light azimuths φi ∈ {0, 7.5, …, 352.5} × 6 view elevations × 48 view
 azimuths, C order ``[plane][θi][φi][θv][φv]`` (1 990 656 bytes). Values are BRDF values in 1/sr.
-In the image convention of SPEC §6 (a white Lambertian reads cos θi) a material with BRDF f reads
+In the value convention of ``docs/conventions.md`` (a white Lambertian reads cos θi) a material with BRDF f reads
 π·f·cos θi: :meth:`UtiaBrdf.image_value` gives that.
 
 The evaluator is multilinear in (θi, φi, θv, φv), with azimuth wrap-around and θ clamped to
@@ -95,7 +95,7 @@ class UtiaBrdf:
     __call__ = evaluate
 
     def image_value(self, theta_i: ArrayLike, phi_i: ArrayLike, theta_v: ArrayLike, phi_v: ArrayLike) -> NDArray[np.float64]:
-        """What the material reads in the SPEC §6 image convention: π·f·cos θi (unit irradiance at normal incidence)."""
+        """What the material reads in the value convention of ``docs/conventions.md``: π·f·cos θi (unit irradiance at normal incidence)."""
         f = self.evaluate(theta_i, phi_i, theta_v, phi_v)
         return np.pi * f * np.cos(np.radians(np.asarray(theta_i, dtype=np.float64)))[..., None]
 
@@ -120,7 +120,15 @@ def read_utia_brdf(path: str | os.PathLike) -> UtiaBrdf:
     if size != N_BYTES:
         raise BtfscanError(f"{path}: expected a UTIA BRDF binary of {N_BYTES} bytes "
                            f"(3×6×48×6×48 float64), got {size} bytes")
-    return UtiaBrdf(np.fromfile(path, dtype="<f8").reshape(SHAPE))
+    if not path.is_file():
+        raise BtfscanError(f"{path}: expected a UTIA BRDF binary, got a folder")
+    table = np.fromfile(path, dtype="<f8").reshape(SHAPE)
+    bad = ~(np.isfinite(table) & (table >= 0))
+    if bad.any():
+        c, ti, pi, tv, pv = (int(x[0]) for x in np.nonzero(bad))
+        raise BtfscanError(f"{path}: {int(bad.sum())} values are negative, NaN or infinite (first: channel {c}, "
+                           f"θi index {ti}, φi index {pi}, θv index {tv}, φv index {pv}); expected a BRDF ≥ 0")
+    return UtiaBrdf(table)
 
 
 def black_reference_brdf(*, albedo: tuple[float, float, float] = (0.035, 0.036, 0.040),

@@ -1,12 +1,13 @@
-"""The UTIA BTF database layout: export and import (SPEC §6, "Interchange formats").
+"""The UTIA BTF database layout: export and import (docs/formats.md).
 
 Layout: one folder per view ``tvTTT_pvPPP/`` holding one file per light
-``tlTTT_plPPP_tvTTT_pvPPP.png`` (8-bit sRGB) or ``.exr`` (half float, linear),
+``tlTTT_plPPP_tvTTT_pvPPP.png`` (8- or 16-bit sRGB) or ``.exr`` (half float, linear),
 angles as three-digit integer degrees (θ = 0 is written with azimuth 000).
 
-- PNG: ``round(255 · sRGB(clip(value × exposure, 0, 1)))``, RGB; importing divides by the exposure
-  again, so a round trip is exact up to 8-bit quantisation of the sRGB values (and loses what
-  the clip removed).
+- PNG: ``round(P · sRGB(clip(value × exposure, 0, 1)))`` with P = 255 (8 bits, the default) or
+  65535 (16 bits), RGB, with an ``sRGB`` chunk so that viewers and image libraries know the
+  encoding; importing divides by the exposure again, so a round trip is exact up to the
+  quantisation of the sRGB values (and loses what the clip removed).
 - EXR: the linear values as half floats (channels R, G, B, ZIP compression); a round trip is exact
   up to float16 rounding.
 
@@ -18,9 +19,9 @@ Export writes into ``<out>.partial`` and renames it into place at the end.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -30,22 +31,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
+from btfscan.colour import srgb_decode, srgb_encode
+from btfscan.io._outputs import EXPORT_SIDECAR, check_output, commit_output, prepare_output
 
 FORMATS = ("png", "exr")
-SIDECAR = "btfscan-utia.json"
+SIDECAR = EXPORT_SIDECAR
 _NAME = re.compile(r"^tl(\d{3})_pl(\d{3})_tv(\d{3})_pv(\d{3})\.(png|exr)$", re.IGNORECASE)
 _FOLDER = re.compile(r"^tv(\d{3})_pv(\d{3})$", re.IGNORECASE)
 
 
 def _srgb_encode(x: NDArray[np.float32], exposure: float) -> NDArray[np.float32]:
-    from btfscan.evaluate._metrics import srgb_encode
-
     return srgb_encode(x, exposure=exposure)
 
 
 def _srgb_decode(v: NDArray[np.float32]) -> NDArray[np.float32]:
-    from btfscan.evaluate._metrics import srgb_decode
-
     return srgb_decode(v)
 
 
@@ -80,12 +79,34 @@ def utia_names(directions: NDArray[np.float64]) -> list[tuple[str, str]]:
     return out
 
 
-def _write_png(path: Path, img: NDArray[np.float32], exposure: float) -> None:
+def png_with_srgb_chunk(data: bytes) -> bytes:
+    r"""Insert an ``sRGB`` chunk (rendering intent 0, perceptual) after a PNG's IHDR chunk.
+
+    >>> import zlib
+    >>> ihdr = b"IHDR" + bytes(13)
+    >>> png = b"\x89PNG\r\n\x1a\n" + (13).to_bytes(4, "big") + ihdr + zlib.crc32(ihdr).to_bytes(4, "big")
+    >>> png_with_srgb_chunk(png)[33:46]
+    b'\x00\x00\x00\x01sRGB\x00\xae\xce\x1c\xe9'
+    """
+    import zlib
+
+    if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        raise BtfscanError("not a PNG stream (no signature and IHDR chunk)")
+    end = 8 + 8 + int.from_bytes(data[8:12], "big") + 4
+    body = b"sRGB\x00"
+    chunk = (1).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+    return data[:end] + chunk + data[end:]
+
+
+def _write_png(path: Path, img: NDArray[np.float32], exposure: float, bit_depth: int = 8) -> None:
     import cv2
 
-    v = np.rint(_srgb_encode(img, exposure) * 255.0).astype(np.uint8)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(v[..., ::-1])):
+    peak, dt = (255.0, np.uint8) if bit_depth == 8 else (65535.0, np.uint16)
+    v = np.rint(_srgb_encode(img, exposure) * peak).astype(dt)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(v[..., ::-1]))
+    if not ok:
         raise BtfscanError(f"{path}: could not write PNG")
+    path.write_bytes(png_with_srgb_chunk(buf.tobytes()))
 
 
 def _write_exr(path: Path, img: NDArray[np.float32]) -> None:
@@ -99,7 +120,7 @@ def _write_exr(path: Path, img: NDArray[np.float32]) -> None:
 def _read_png(path: Path) -> NDArray[np.float32]:
     import cv2
 
-    v = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    v = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if v is None:
         raise BtfscanError(f"{path}: not a readable PNG")
     if v.ndim == 2:
@@ -144,10 +165,12 @@ def export_utia(
     overwrite: bool = False,
     workers: int = 2,
     progress: bool = True,
+    bit_depth: int = 8,
 ) -> Path:
     """Write an image set as a UTIA BTF database folder (see the module docstring); returns the folder.
 
-    ``format`` is ``"png"`` (8-bit sRGB of ``clip(value × exposure)``) or ``"exr"`` (linear half float).
+    ``format`` is ``"png"`` (sRGB of ``clip(value × exposure)``, 8 or 16 bits per channel by
+    ``bit_depth``, with an ``sRGB`` chunk) or ``"exr"`` (linear half float).
     """
     from tqdm import tqdm
 
@@ -157,14 +180,12 @@ def export_utia(
         raise BtfscanError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
     if not exposure > 0:
         raise BtfscanError(f"exposure must be positive, got {exposure}")
+    if bit_depth not in (8, 16):
+        raise BtfscanError(f"bit_depth must be 8 or 16, got {bit_depth}")
     ds = open_imageset(btf_path)
     names = utia_names(ds.directions)
     out = Path(out_dir)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise BtfscanError(f"{out}: exists and is not empty (use --force to replace it)")
-    part = Path(str(out) + ".partial")
-    if part.exists():
-        shutil.rmtree(part)
+    part = prepare_output(out, force=overwrite, kind="export")
     for folder in sorted({f for f, _ in names}):
         (part / folder).mkdir(parents=True, exist_ok=True)
     ext = "." + format
@@ -174,7 +195,7 @@ def export_utia(
         folder, stem = names[i]
         p = part / folder / (stem + ext)
         if format == "png":
-            _write_png(p, img, exposure)
+            _write_png(p, img, exposure, bit_depth)
         else:
             _write_exr(p, img)
 
@@ -188,7 +209,8 @@ def export_utia(
     meta = {
         "format": "utia-btf",
         "file_format": format,
-        "encoding": "8-bit sRGB of clip(value*exposure, 0, 1)" if format == "png" else "linear half float",
+        "encoding": f"{bit_depth}-bit sRGB of clip(value*exposure, 0, 1)" if format == "png" else "linear half float",
+        "bit_depth": int(bit_depth) if format == "png" else 16,
         "exposure": float(exposure),
         "n_images": ds.n_images,
         "height": ds.height,
@@ -199,10 +221,7 @@ def export_utia(
         "source": str(ds.path),
     }
     (part / SIDECAR).write_text(json.dumps(meta, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(part, out)
-    return out
+    return commit_output(part, out, force=overwrite, kind="export")
 
 
 def scan_utia(in_dir: str | os.PathLike) -> tuple[NDArray[np.float64], list[Path], str]:
@@ -253,25 +272,33 @@ def import_utia(
     pixel_pitch_mm: float | None = None,
     workers: int = 2,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Read a UTIA BTF folder into an image set of kind ``"btf"`` (sampling ``utia81`` when all 6561 are there).
 
     PNG values are sRGB-decoded and divided by ``exposure`` (default: the sidecar's, else 1).
+    An existing store at ``out_path`` is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
     """
     from tqdm import tqdm
 
     from btfscan.io._store import create_imageset
 
     root = Path(in_dir)
+    check_output(out_path, force=overwrite, kind="imageset")
     dirs, files, fmt = scan_utia(root)
     meta: dict[str, Any] = {}
     if (root / SIDECAR).exists():
         try:
             meta = json.loads((root / SIDECAR).read_text(encoding="utf-8"))
-        except ValueError as exc:
+        except (OSError, ValueError) as exc:
             raise BtfscanError(f"{root / SIDECAR}: not valid JSON ({exc})") from None
-    exp = float(exposure if exposure is not None else meta.get("exposure", 1.0))
-    if not exp > 0:
+        if not isinstance(meta, dict):
+            raise BtfscanError(f"{root / SIDECAR}: expected a JSON object, got {type(meta).__name__}")
+    try:
+        exp = float(exposure if exposure is not None else meta.get("exposure", 1.0))
+    except (TypeError, ValueError):
+        raise BtfscanError(f"{root / SIDECAR}: field 'exposure' must be a number, got {meta.get('exposure')!r}") from None
+    if not (exp > 0 and math.isfinite(exp)):
         raise BtfscanError(f"exposure must be positive, got {exp}")
     read = _read_png if fmt == "png" else _read_exr
     first = read(files[0])
@@ -279,6 +306,8 @@ def import_utia(
     n = len(files)
     utia = n == 6561 and dirs.shape == (6561, 4)
     pitch = pixel_pitch_mm if pixel_pitch_mm is not None else meta.get("pixel_pitch_mm")
+    if pixel_pitch_mm is None and pitch is not None and not (isinstance(pitch, (int, float)) and math.isfinite(pitch) and pitch > 0):
+        raise BtfscanError(f"{root / SIDECAR}: field 'pixel_pitch_mm' must be a positive number, got {pitch!r}")
     prov = {"imported_from": str(root), "import_format": f"utia-{fmt}", "source_provenance": meta.get("provenance")}
     k = 81
 
@@ -298,6 +327,7 @@ def import_utia(
         dtype=dtype,
         pixel_pitch_mm=pitch,
         provenance=prov,
+        overwrite=overwrite,
     ) as wr, ThreadPoolExecutor(max_workers=max(1, workers)) as pool, tqdm(
         total=n, unit="img", desc="import", disable=None if progress else True
     ) as bar:

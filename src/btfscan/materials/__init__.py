@@ -1,4 +1,4 @@
-"""Procedural reference materials: micro-geometry models (issue 2 part 4).
+"""Procedural reference materials: micro-geometry models (docs/materials.md).
 
 Look-alikes of the paper's seven UTIA samples (paper §V, Fig. 5) built from
 periodic height fields with per-point materials; shading includes masking,

@@ -1,14 +1,18 @@
-"""`btfscan materials` and `btfscan reference` (issue 2 part 4)."""
+"""`btfscan materials` and `btfscan reference`."""
 
 from __future__ import annotations
 
 import argparse
+
+from btfscan.cli import add_output_options, print_output
+from btfscan.geometry import DEFAULT_PITCH_MM
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("materials", help="list the procedural reference materials",
                               description="List the procedural materials with a one-line description "
                                           "(* marks the seven look-alikes of the paper's samples).")
+    add_output_options(p, writes=False)
     p.set_defaults(func=_cmd_materials)
 
     p = subparsers.add_parser("reference", help="write the dense 81x81 BTF of a material patch",
@@ -17,9 +21,10 @@ def register(subparsers) -> None:
     p.add_argument("name", help="material name (see `btfscan materials`)")
     p.add_argument("--size", type=int, required=True, help="patch size in texels (N x N)")
     p.add_argument("--out", required=True, help="output image set (name ending in .zarr)")
-    p.add_argument("--pitch-mm", type=float, default=0.0747, help="texel pitch in mm (default 0.0747, 340 DPI)")
+    p.add_argument("--pitch-mm", type=float, default=DEFAULT_PITCH_MM,
+                   help="texel pitch in mm (default %(default)s, the rig's 340 DPI)")
     p.add_argument("--seed", type=int, default=0, help="texture seed (default 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_output_options(p, what="image set")
     p.set_defaults(func=_cmd_reference)
 
 
@@ -35,14 +40,15 @@ def _cmd_materials(args: argparse.Namespace) -> int:
 
 
 def _cmd_reference(args: argparse.Namespace) -> int:
-    from btfscan import BtfscanError
+    from btfscan import UsageError
     from btfscan.materials import get_material, write_reference
 
     if args.size < 1:
-        raise BtfscanError(f"--size must be a positive number of texels, got {args.size}")
+        raise UsageError(f"--size must be a positive number of texels, got {args.size}")
     if not args.pitch_mm > 0:
-        raise BtfscanError(f"--pitch-mm must be > 0, got {args.pitch_mm}")
+        raise UsageError(f"--pitch-mm must be > 0, got {args.pitch_mm}")
     mat = get_material(args.name, seed=args.seed)
-    path = write_reference(mat, args.out, size=args.size, pitch_mm=args.pitch_mm, progress=not args.no_progress)
-    print(path)
+    path = write_reference(mat, args.out, size=args.size, pitch_mm=args.pitch_mm, progress=not args.quiet,
+                           overwrite=args.force)
+    print_output(path)
     return 0

@@ -259,7 +259,7 @@ def _lambda(wx, wy, wz, G, at, ab, frame_t):
 
 @njit(cache=True, fastmath=_FM)
 def _radiance(G, ths, thb, lx, ly, lz, vx, vy, vz, prm, out, o):
-    """Value of one texel (SPEC §6 convention) for unit light l and view v given
+    """Value of one texel (``docs/conventions.md`` "Values") for unit light l and view v given
     its gathered attributes and horizon tangents; adds into out[o:o+3]."""
     if lz <= 0.0 or vz <= 0.0:
         out[o] = 0.0

@@ -3,7 +3,7 @@
 A material is one period (Px × Py mm) of a continuous, periodic height field
 with per-point material parameters, tabulated on a fine grid and looked up
 bilinearly with wrap-around (so any texel grid, pitch and origin works and the
-material tiles exactly). Shading of a texel (issue 2 part 4):
+material tiles exactly). Shading of a texel (docs/materials.md):
 
 1. masking and parallax: the view ray through the texel's point on the
    reference plane z = 0 (the mean height) is marched down the height field;
@@ -19,7 +19,7 @@ material tiles exactly). Shading of a texel (issue 2 part 4):
 5. inter-reflection: albedo·ρ̄·(1 − V)·cos θi — a cavity that sees only a
    fraction V of the sky gets light back from its lit walls (ρ̄ the mean albedo).
 
-Values follow SPEC §6: unit irradiance at normal incidence along the light;
+Values follow ``docs/conventions.md`` ("Values"): unit irradiance at normal incidence along the light;
 a flat white Lambertian reads cos θi.
 """
 
@@ -33,10 +33,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from btfscan._errors import BtfscanError
+from btfscan.geometry import DEFAULT_PITCH_MM
 from btfscan.materials import _fast as F
 from btfscan.materials import _kernels as K
 
-DEFAULT_PITCH_MM = 0.0747  # 340 DPI, the rig's crop (paper §IV-C)
 N_AZIMUTH_BINS = 16
 MAX_MARCH_STEPS = 48
 
@@ -161,7 +161,7 @@ class Material:
         """The same material without its non-local effects: no masking/parallax,
         no self-shadowing, no scattering or inter-reflection — a plain SVBRDF
         with the same per-point normals, albedo and lobes, cosine-shaded. For
-        tests and comparisons (issue 2: "darker in the valleys than a
+        tests and comparisons: a BTF is "darker in the valleys than a
         cosine-shaded SVBRDF would")."""
         import copy
 
@@ -183,7 +183,7 @@ class Material:
     @staticmethod
     def texel_centres(size: int | Sequence[int], pitch_mm: float = DEFAULT_PITCH_MM,
                       origin_mm: Sequence[float] = (0.0, 0.0)) -> tuple[NDArray, NDArray]:
-        """x (W,) and y (H,) of the texel centres (mm): row 0 at max y (SPEC §2)."""
+        """x (W,) and y (H,) of the texel centres (mm): row 0 at max y (``docs/conventions.md``)."""
         H, W = _size(size)
         if not pitch_mm > 0:
             raise BtfscanError(f"pitch_mm must be > 0, got {pitch_mm}")
@@ -203,7 +203,7 @@ class Material:
     def evaluate(self, directions: ArrayLike, *, size: int | Sequence[int], pitch_mm: float = DEFAULT_PITCH_MM,
                  origin_mm: Sequence[float] = (0.0, 0.0), supersample: int = 1) -> NDArray[np.float32]:
         """Images (M, H, W, 3) float32 for directional light and view (M, 4) rows
-        θi, φi, θv, φv in degrees (SPEC §2, §6): the value at each texel centre, or with
+        θi, φi, θv, φv in degrees (``docs/conventions.md``): the value at each texel centre, or with
         ``supersample`` s > 1 the mean of s×s points spread over the texel (its area average, as
         a sensor of that pitch or a downsampled finer measurement records it)."""
         from btfscan.geometry import angles_to_vectors

@@ -1,4 +1,4 @@
-"""Dense 81×81 reference BTFs of the procedural materials (issue 2 part 4)."""
+"""Dense 81×81 reference BTFs of the procedural materials (docs/materials.md)."""
 
 from __future__ import annotations
 
@@ -30,18 +30,22 @@ def write_reference(
     seed: int = 0,
     supersample: int = 1,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Write the dense BTF (kind ``btf``, sampling ``utia81``, float16) of an
-    H×W texel patch centred on ``origin_mm`` (SPEC §2, §6).
+    H×W texel patch centred on ``origin_mm`` (``docs/conventions.md``).
 
     Texels are the material at their centres, or with ``supersample`` s > 1 the mean of s×s
     points over each texel's area (a finer reference downsampled to this pitch, as the paper's
-    UTIA references are to the rig's 340 DPI; SPEC §7).
+    UTIA references are to the rig's 340 DPI; paper §V).
 
     Images are computed one view at a time (81 lights per view, the store's
     chunking), so memory stays at a few view blocks whatever the patch size.
+    An existing store at ``out_path`` is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
     """
-    from btfscan.io import create_imageset
+    from btfscan.io import check_output, create_imageset
+
+    check_output(out_path, force=overwrite, kind="imageset")
 
     mat = name_or_material if isinstance(name_or_material, Material) else get_material(name_or_material, seed=seed)
     H, W = _size(size)
@@ -69,7 +73,7 @@ def write_reference(
     buf = np.empty((81, min(band, H) * ss, W * ss, 3), np.float32)
     L = np.ascontiguousarray(vecs)
     with create_imageset(out_path, directions=dirs, height=H, width=W, kind="btf", sampling="utia81",
-                         dtype="float16", pixel_pitch_mm=pitch_mm, provenance=prov) as w:
+                         dtype="float16", pixel_pitch_mm=pitch_mm, provenance=prov, overwrite=overwrite) as w:
         with tqdm(total=81 * 81, desc=f"reference {mat.name}", unit="img", disable=None if progress else True) as bar:
             for vi in range(81):
                 for r0 in range(0, H, band):

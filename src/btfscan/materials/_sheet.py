@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from btfscan.colour import srgb_encode
+from btfscan.geometry import DEFAULT_PITCH_MM
+
 #: (label, θi, φi, θv, φv) of the sheet's columns
 COLUMNS = (
     ("l 0/0, v 0/0", 0.0, 0.0, 0.0, 0.0),
@@ -21,8 +24,7 @@ COLUMNS = (
 
 
 def _srgb(x):
-    x = np.clip(x, 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return srgb_encode(x, dtype=np.float64)
 
 
 def contact_sheet(path: str | Path, *, size: int = 96, names=None) -> Path:
@@ -47,7 +49,7 @@ def contact_sheet(path: str | Path, *, size: int = 96, names=None) -> Path:
                 ax.set_title(COLUMNS[c][0], fontsize=7)
             if c == 0:
                 ax.set_ylabel(n, fontsize=8)
-    fig.suptitle(f"btfscan materials: {size}x{size} texels at 0.0747 mm (sRGB, exposure 0.7); columns θ/φ in degrees",
+    fig.suptitle(f"btfscan materials: {size}x{size} texels at {DEFAULT_PITCH_MM} mm (sRGB, exposure 0.7); columns θ/φ in degrees",
                  fontsize=8)
     fig.tight_layout()
     path = Path(path)

@@ -1,5 +1,5 @@
 """Capture processing: a capture folder -> a registered, calibrated slice set
-(paper §IV-B, IV-C; SPEC §4; issue 4). ``btfscan process CAPTURE --out slices.zarr``.
+(paper §IV-B, IV-C; docs/processing.md). ``btfscan process CAPTURE --out slices.zarr``.
 
 Stages, each a pure function usable on its own:
 
@@ -11,49 +11,70 @@ Stages, each a pure function usable on its own:
 - photometry: :func:`linearize`, :func:`compensation_factor` (Eq. 1–2), :func:`resample_azimuth`,
   :func:`fit_colour_matrix`, :func:`delta_e2000`; the per-image trend across the crop from the
   texels' own directions: :func:`block_log_means`, :func:`fit_flat_fields`, :func:`flat_field`
-- the whole pipeline: :func:`process_capture` with :class:`ProcessSettings`
+- the whole pipeline: :func:`process_capture` with :class:`ProcessSettings`; its pieces:
+  :func:`load_inputs` (:class:`CaptureInputs`), :func:`calibration_frames`,
+  :func:`capture_warnings`, :class:`FrameRegistrar` (one frame onto the texel grid) and the
+  stage cache (:class:`StageCache`, :func:`stage_key`, :func:`file_fingerprint`)
 """
 
 from btfscan.process._calib import CameraModel, Undistorter, calibrate_camera, find_checkerboard
-from btfscan.process._cache import StageCache
-from btfscan.process._directions import light_angles, light_position, view_angles
+from btfscan.process._cache import StageCache, file_fingerprint, stage_key
+from btfscan.process._directions import light_angles, light_position, sample_frame_rotation, view_angles
 from btfscan.process._frames import (
     FrameScan,
     FrameSelection,
     RotationModel,
+    VideoInfo,
     decode_frames,
     fit_rotation,
+    grid_window,
     nominal_rotation,
     scan_video,
     select_frames,
     video_info,
+    window_weights,
 )
 from btfscan.process._photometric import (
+    black_ring_points,
     block_log_means,
     compensation_factor,
     delta_e2000,
+    eval_surface,
     fit_colour_matrix,
     fit_flat_fields,
+    fit_surface,
     flat_field,
+    led_irradiance,
     linearize,
     resample_azimuth,
 )
 from btfscan.process._pipeline import ProcessSettings, process_capture
+from btfscan.process._select import CLIPPED_WARN, capture_warnings
+from btfscan.process._slice import FrameRegistrar
+from btfscan.process._stages import CaptureInputs, calibration_frames, load_inputs
 from btfscan.process._register import (
     BoardLayout,
     SamplePlane,
     detect_border,
     fit_sample_plane,
+    from_lattice,
+    lattice_nodes,
     pca_residual,
     projection_map,
     solve_pose,
+    texel_grid_mm,
+    warp,
 )
 
 __all__ = [
+    "CLIPPED_WARN", "CaptureInputs", "FrameRegistrar", "VideoInfo", "calibration_frames", "capture_warnings",
+    "file_fingerprint", "load_inputs", "stage_key",
     "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
-    "SamplePlane", "StageCache", "Undistorter", "block_log_means", "calibrate_camera", "compensation_factor",
-    "decode_frames", "delta_e2000", "detect_border", "find_checkerboard", "fit_colour_matrix",
-    "fit_flat_fields", "flat_field", "fit_rotation", "fit_sample_plane", "light_angles", "light_position",
+    "SamplePlane", "StageCache", "Undistorter", "black_ring_points", "block_log_means", "calibrate_camera",
+    "compensation_factor", "decode_frames", "delta_e2000", "detect_border", "eval_surface", "find_checkerboard",
+    "fit_colour_matrix", "fit_flat_fields", "fit_rotation", "fit_sample_plane", "fit_surface", "flat_field",
+    "from_lattice", "grid_window", "lattice_nodes", "led_irradiance", "light_angles", "light_position",
     "linearize", "nominal_rotation", "pca_residual", "process_capture", "projection_map", "resample_azimuth",
-    "scan_video", "select_frames", "solve_pose", "video_info", "view_angles",
+    "sample_frame_rotation", "scan_video", "select_frames", "solve_pose", "texel_grid_mm", "video_info",
+    "view_angles", "warp", "window_weights",
 ]

@@ -1,6 +1,6 @@
 """Stage cache: each stage's result is stored under the output's working area, keyed by a hash
 of its inputs and settings, so an interrupted run resumes and a changed setting reruns only the
-stages that depend on it (issue 4).
+stages that depend on it (``docs/processing.md``).
 
 A key is the SHA-256 of a canonical JSON of the stage name, its settings, fingerprints of the
 input files (path, size, modification time) and the keys of the upstream stages it uses.
@@ -51,6 +51,27 @@ def file_fingerprint(path: str | os.PathLike) -> dict:
     return {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
+def stage_key(stage: str, *, files: dict[str, Any] | None = None, settings: dict | None = None,
+              **inputs: Any) -> str:
+    """The cache key of one pipeline stage, the one way every stage makes its key.
+
+    ``files``: name -> input file (or list of files), entered by :func:`file_fingerprint`;
+    ``settings``: the stage's part of the settings (``ProcessSettings.subset``); ``inputs``:
+    everything else the result depends on (upstream stage keys, calibration, rig values).
+
+    >>> stage_key("demo", settings={"a": 1}, upstream="x") == stage_key("demo", upstream="x", settings={"a": 1})
+    True
+    >>> stage_key("demo", settings={"a": 1}) == stage_key("demo", settings={"a": 2})
+    False
+    """
+    d = dict(inputs)
+    for name, f in (files or {}).items():
+        d[name] = [file_fingerprint(p) for p in f] if isinstance(f, (list, tuple)) else file_fingerprint(f)
+    if settings is not None:
+        d["settings"] = settings
+    return StageCache.key(stage, d)
+
+
 class StageCache:
     """Results of pipeline stages, one folder per key: ``arrays.npz`` and ``meta.json``."""
 
@@ -61,9 +82,11 @@ class StageCache:
         self.misses: list[str] = []
 
     @staticmethod
-    def key(stage: str, inputs: dict) -> str:
-        # a stage's result from another btfscan version is not reused: the code may have changed
-        blob = json.dumps({"stage": stage, "btfscan": __version__, **inputs}, sort_keys=True, default=_default)
+    def key(stage: str, inputs: dict, *, version: str = __version__) -> str:
+        """The key of a stage's result: ``stage-<hash>`` of the stage, the btfscan ``version`` that
+        computes it (a result of another version is not reused: the code may have changed) and
+        ``inputs``."""
+        blob = json.dumps({"stage": stage, "btfscan": version, **inputs}, sort_keys=True, default=_default)
         return f"{stage}-{hashlib.sha256(blob.encode()).hexdigest()[:24]}"
 
     def _dir(self, key: str) -> Path:

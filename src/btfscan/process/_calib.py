@@ -1,5 +1,5 @@
 """Stage 2: camera calibration from a checkerboard recording and removal of lens distortion
-(paper §IV-C, Bouguet's method = OpenCV's calibrateCamera; SPEC §4.2)."""
+(paper §IV-C, Bouguet's method = OpenCV's calibrateCamera; docs/processing.md)."""
 
 from __future__ import annotations
 

@@ -1,19 +1,19 @@
-"""``btfscan process CAPTURE_DIR --out slices.zarr [--report DIR]`` (issue 4)."""
+"""``btfscan process CAPTURE_DIR --out slices.zarr [--report DIR]``."""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
-from btfscan.process._pipeline import WARP_INTERPOLATION, ProcessSettings
+from btfscan.cli import add_output_options, print_output
+from btfscan.process._settings import WARP_INTERPOLATION, ProcessSettings
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "process",
         help="capture folder (8 videos + calibration + targets) -> registered, calibrated slice set",
-        description="Process a capture folder (docs/capture-format.md) into a slice set (SPEC §4). "
+        description="Process a capture folder (docs/capture-format.md) into a slice set (paper §IV-C; docs/processing.md). "
         "Stage results are cached in OUT.work/, so an interrupted run resumes.",
     )
     p.add_argument("capture", help="capture folder with rig.toml")
@@ -40,69 +40,23 @@ def register(subparsers) -> None:
                    help="interpolation of the raw frame at the registered texels (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="slices processed at once (threads; default: one per core, at most 8)")
-    p.add_argument("--no-progress", action="store_true")
+    add_output_options(p, what="slice set or report folder")
     p.set_defaults(func=_run)
-
-    a = subparsers.add_parser(
-        "process-accuracy",
-        help="check a processed slice set against a simulated capture's truth (issue 4 targets)",
-        description="Compare SLICES (from `btfscan process CAPTURE`) with CAPTURE/truth/: view-direction, "
-        "registration, height, exposure and colour errors; optionally write the table into a docs file.",
-    )
-    a.add_argument("capture", help="simulated capture folder (with truth/)")
-    a.add_argument("--slices", required=True, help="the slice set processed from it")
-    a.add_argument("--docs", default=None, help="markdown file to (re)write the accuracy table into")
-    a.add_argument("--name", default=None, help="row label (default: the capture folder's name)")
-    a.add_argument("--end-to-end", default=None, metavar="WORK_DIR",
-                   help="also reconstruct process(simulate(M)) and sparse(M) and compare their PSNR against "
-                   "truth/reference.zarr (needs a fine reference: simulate --truth-size >= 48)")
-    a.add_argument("--budget", action="store_true",
-                   help="also split the per-image error at full resolution into rig geometry, camera blur "
-                   "and noise/compensation (one grid image per slice; for a slice set processed with --no-flatten; see "
-                   "docs/processing.md)")
-    a.set_defaults(func=_accuracy)
 
 
 def _run(args: argparse.Namespace) -> int:
     from btfscan.process._pipeline import process_capture
 
-    s = dataclasses.replace(ProcessSettings(), fit_plane=not args.no_plane_fit, resample=not args.no_resample,
-                            colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
-                            dtype=args.dtype, warp_interpolation=args.warp,
-                            grid_average_deg=args.grid_average, flatten=not args.no_flatten,
-                            flatten_degree=args.flatten_degree)
+    s = ProcessSettings(fit_plane=not args.no_plane_fit, resample=not args.no_resample,
+                        colour=not args.no_colour, window=args.window, black_degree=args.black_degree,
+                        dtype=args.dtype, warp_interpolation=args.warp,
+                        grid_average_deg=args.grid_average, flatten=not args.no_flatten,
+                        flatten_degree=args.flatten_degree)
     path = process_capture(args.capture, args.out, report=args.report, settings=s,
-                            progress=not args.no_progress, workers=args.workers)
+                            progress=not args.quiet, workers=args.workers, overwrite=args.force)
     from btfscan.io import open_imageset
 
-    for w in open_imageset(path).provenance.get("warnings", []):
+    for w in open_imageset(path).provenance.get("warnings", []):  # printed even with --quiet
         print(f"warning: {w}", file=sys.stderr)
-    print(path)
-    return 0
-
-
-def _accuracy(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
-    from btfscan.process._accuracy import accuracy, target_summary, write_docs_table
-
-    r = accuracy(args.capture, args.slices)
-    if args.end_to_end:
-        from btfscan.process._accuracy import end_to_end
-
-        r.update(end_to_end(args.capture, args.slices, args.end_to_end, texels="area"))
-        point = end_to_end(args.capture, args.slices, Path(args.end_to_end) / "point", texels="point")
-        r.update({f"{k}_point": v for k, v in point.items() if k.startswith("psnr")})
-    if args.budget:
-        from btfscan.process._accuracy import error_budget
-
-        r["error_budget"] = error_budget(args.capture, args.slices)["rms"]
-    print(json.dumps(r, indent=1))
-    if args.docs:
-        name = args.name or Path(args.capture).name
-        write_docs_table(args.docs, name, r, command="btfscan process-accuracy CAPTURE --slices SLICES --docs DOCS")
-    summary = target_summary(r)
-    if summary:
-        print(summary)
+    print_output(path)
     return 0

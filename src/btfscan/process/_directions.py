@@ -1,4 +1,4 @@
-"""Stage 4: directions (paper §IV-C "Obtaining View and Illumination Directions"; SPEC §4.4).
+"""Stage 4: directions (paper §IV-C "Obtaining View and Illumination Directions"; docs/conventions.md).
 
 θv, φv come from the camera's extrinsics (pose from the registered border corners and the
 intrinsics), expressed at the sample centre in the sample's own frame (the board frame moved

@@ -1,4 +1,4 @@
-"""Stage 1: frame scan and frame selection (paper §IV-C "Frame Filtering"; SPEC §4.1).
+"""Stage 1: frame scan and frame selection (paper §IV-C "Frame Filtering"; docs/processing.md).
 
 A reduced-size decode pass (FFmpeg's ``lowres`` JPEG decoding through PyAV) measures every
 frame's mean brightness and an edge-based sharpness (variance of the Laplacian); a linear
@@ -77,10 +77,12 @@ def video_info(path: str | os.PathLike) -> VideoInfo:
     container = _open(path)
     try:
         st = container.streams.video[0]
+        cc = st.codec_context
+        if cc is None or not cc.width or not cc.height:
+            raise BtfscanError(f"{path}: the video stream has no decodable codec or frame size (corrupt header?)")
         rate = st.average_rate or st.base_rate or st.guessed_rate
         fps = float(rate) if rate else 0.0
-        return VideoInfo(str(path), int(st.codec_context.width), int(st.codec_context.height), fps,
-                         int(st.frames or 0), str(st.codec_context.name))
+        return VideoInfo(str(path), int(cc.width), int(cc.height), fps, int(st.frames or 0), str(cc.name))
     finally:
         container.close()
 
@@ -255,7 +257,7 @@ def select_frames(
     saturated: float = 0.5,
     label: str = "slice",
 ) -> FrameSelection:
-    """Choose the frames of one slice (paper §IV-C; SPEC §4.1).
+    """Choose the frames of one slice (paper §IV-C).
 
     ``360/step_deg`` grid frames (24 for 15°), each the sharpest usable frame within ±``window``
     frames of the frame nominally at that azimuth; the ``n_bright`` brightest usable frames

@@ -1,9 +1,9 @@
 """Stages 5–7: azimuth resampling, exposure / light non-uniformity compensation (paper Eq. 1–2)
-and colour calibration (paper §IV-C; SPEC §4.5–4.7).
+and colour calibration (paper §IV-C; docs/processing.md).
 
 Compensation: the black material's intensity C_i(p, j) is read at points p of the black ring
 beyond the white border (away from the dot and the chart), divided by its known value
-B(ξ_i(p), j) (UTIA BRDF, SPEC §6 convention), and the ratio — exposure × irradiance — is fitted by
+B(ξ_i(p), j) (UTIA BRDF, in the value convention of ``docs/conventions.md``), and the ratio — exposure × irradiance — is fitted by
 a low-order polynomial surface per channel and evaluated in the sample area ("interpolated
 linearly", degree 1 = bilinear). K_i(x, y) = (1/3) Σ_j 1 / S_ij(x, y), which is the paper's
 K_i = (1/3) Σ_j B(ξ(i), j) / C_i(x, y, j) when B is taken at the frame's central directions;
@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from btfscan._errors import BtfscanError
+from btfscan.colour import srgb_decode
 from btfscan.geometry import circular_difference
 
 
@@ -44,7 +45,7 @@ def _lut(response: str) -> NDArray[np.float32]:
     if response not in _LUTS:
         s = np.arange(256, dtype=np.float64) / 255.0
         if response == "srgb":
-            v = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
+            v = srgb_decode(s, dtype=np.float64)
         elif response == "gamma2.2":
             v = s**2.2
         elif response == "linear":

@@ -1,4 +1,4 @@
-"""Stage 3: registration (paper §IV-C "Frame Filtering and Registration"; SPEC §4.3).
+"""Stage 3: registration (paper §IV-C "Frame Filtering and Registration"; docs/processing.md).
 
 1. The white border's outer edge is found (Otsu threshold + the largest convex quadrilateral
    for a coarse estimate), each side is located by :func:`cv2.HoughLines` on Canny edges in a band
@@ -31,7 +31,7 @@ _DEBUG = False
 
 @dataclass(frozen=True)
 class BoardLayout:
-    """Geometry of the board around the sample, in mm in the sample frame (SPEC §2).
+    """Geometry of the board around the sample, in mm in the sample frame (``docs/conventions.md``).
 
     The sample window (inner edge of the white border) is a square of side ``window_mm``
     centred at the origin; the white border extends ``border_mm`` beyond it; the black

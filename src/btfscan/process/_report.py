@@ -8,14 +8,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from btfscan.colour import srgb_encode
 from btfscan.geometry import circular_difference
 
 
 def _png(path: Path, rgb_float_or_u8: np.ndarray, *, width: int | None = None) -> str:
     a = np.asarray(rgb_float_or_u8)
     if a.dtype != np.uint8:
-        x = np.clip(a.astype(np.float32), 0, 1)
-        a = np.rint(np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055) * 255).astype(np.uint8)
+        a = np.rint(srgb_encode(a) * 255).astype(np.uint8)
     if width is not None and a.shape[1] != width:
         h = int(round(a.shape[0] * width / a.shape[1]))
         a = cv2.resize(a, (width, h), interpolation=cv2.INTER_AREA)
@@ -24,7 +24,8 @@ def _png(path: Path, rgb_float_or_u8: np.ndarray, *, width: int | None = None) -
 
 
 def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix, chart_measured, chart_reference,
-                 delta_e_before, delta_e_after, times, layout, undistorter, flat_span_pct=None) -> Path:
+                 delta_e_before, delta_e_after, times, layout, undistorter, flat_span_pct=None,
+                 overwrite: bool = False) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -32,8 +33,10 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
 
     from btfscan.process._frames import decode_frames
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from btfscan.io import commit_output, prepare_output
+
+    final = Path(out_dir)
+    out = prepare_output(final, force=overwrite, kind="report")  # written here, renamed at the end
     parts = ["<!doctype html><meta charset='utf-8'><title>btfscan process report</title>",
              "<style>body{font-family:sans-serif;max-width:1200px}img{margin:1px}td,th{padding:2px 8px}</style>",
              f"<h1>Processing report</h1><p>Capture: {html.escape(str(capture.root))}</p>"]
@@ -48,14 +51,14 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
                  f"({camera.n_views} views)</p><p>Sample plane: {html.escape(str(plane_fit))}</p>")
     # per slice: angles plot, thumbnails, overlay
     for r in results:
-        name = r["entry"].name
+        name = r.entry.name
         parts.append(f"<h2>Slice {html.escape(name)}</h2>")
-        for w in r.get("warnings", []):
+        for w in r.warnings:
             parts.append(f"<p style='color:#a40'>{html.escape(w)}</p>")
-        m = np.asarray(r["measured"])
-        spec_dirs = np.asarray(r["directions"])
+        m = np.asarray(r.measured)
+        spec_dirs = np.asarray(r.directions)
         fig, ax = plt.subplots(1, 2, figsize=(9, 3))
-        nominal_tv = r["entry"].camera_elevation_deg
+        nominal_tv = r.entry.camera_elevation_deg
         ax[0].plot(m[:, 3], m[:, 2], "o", ms=3, label="θv measured")
         ax[0].axhline(nominal_tv, color="k", lw=0.8, label="θv nominal")
         ax[0].plot(m[:, 3], m[:, 0], "s", ms=3, label="θi (rig)")
@@ -67,16 +70,16 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
         plt.close(fig)
         parts.append(f"<img src='{name}_angles.png'>")
         thumbs = []
-        for k, img in enumerate(np.asarray(r["images"], np.float32)):
+        for k, img in enumerate(np.asarray(r.images, np.float32)):
             fn = _png(out / f"{name}_{k:02d}.png", img, width=96)
-            thumbs.append(f"<img src='{fn}' title='frame {int(r['frames'][k])} {r['roles'][k]}'>")
+            thumbs.append(f"<img src='{fn}' title='frame {int(r.frames[k])} {r.roles[k]}'>")
         parts.append("<div>" + "".join(thumbs) + "</div>")
         # registration overlay on the first raw frame
-        f0 = int(r["frames"][0])
-        raw = undistorter(decode_frames(r["path"], [f0], progress=False)[0])
-        sel_frames = list(np.asarray(r["sel"].frames))
+        f0 = int(r.frames[0])
+        raw = undistorter(decode_frames(r.path, [f0], progress=False)[0])
+        sel_frames = list(np.asarray(r.selection.frames.frames))
         i0 = sel_frames.index(f0)
-        c = np.asarray(r["geo"]["corners"][i0])
+        c = np.asarray(r.selection.poses["corners"][i0])
         ov = raw.copy()
         cv2.polylines(ov, [np.rint(c).astype(np.int32)], True, (255, 0, 0), 1, cv2.LINE_AA)
         for p in c:
@@ -84,7 +87,7 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
         parts.append(f"<p>Registration overlay (frame {f0}): <br><img src='{_png(out / f'{name}_overlay.png', ov, width=640)}'></p>")
         # exposure curve
         fig, ax = plt.subplots(figsize=(4.5, 2.5))
-        ax.plot(m[:, 3], r["kscale"], "o", ms=3)
+        ax.plot(m[:, 3], r.kscale, "o", ms=3)
         ax.set_xlabel("φv (deg)"), ax.set_ylabel("K at centre")
         fig.tight_layout()
         fig.savefig(out / f"{name}_exposure.png", dpi=80)
@@ -95,8 +98,8 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
         fig, ax = plt.subplots(figsize=(6, 3))
         start = 0
         for r in results:
-            d = np.asarray(r["directions"])
-            ax.plot(d[:, 3], flat_span_pct[start:start + len(d)], "o", ms=3, label=r["entry"].name)
+            d = np.asarray(r.directions)
+            ax.plot(d[:, 3], flat_span_pct[start:start + len(d)], "o", ms=3, label=r.entry.name)
             start += len(d)
         ax.set_yscale("log")  # a few per cent on most images, up to ×3 on specular ones
         ax.set_xlabel("φv (deg)"), ax.set_ylabel("trend removed, max/min − 1 (%)")
@@ -119,6 +122,5 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
     sw[2] = meas @ np.asarray(colour_matrix).T
     big = np.repeat(np.repeat(sw, 24, axis=0), 24, axis=1)
     parts.append(f"<p>rows: reference, measured, calibrated<br><img src='{_png(out / 'chart.png', big)}'></p>")
-    p = out / "index.html"
-    p.write_text("\n".join(parts))
-    return p
+    (out / "index.html").write_text("\n".join(parts), encoding="utf-8")
+    return commit_output(out, final, force=overwrite, kind="report") / "index.html"

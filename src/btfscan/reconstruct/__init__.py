@@ -1,4 +1,4 @@
-"""Slice set -> 81×81 BTF (SPEC §5; paper §III, §IV-C; issue 2 part 6).
+"""Slice set -> 81×81 BTF (paper §III, §IV-C; docs/reconstruction.md).
 
 Methods live in a registry (:data:`METHODS`); :func:`reconstruct_array` works
 in memory, :func:`reconstruct` streams a slice-set store into a BTF store
@@ -21,26 +21,50 @@ from btfscan.reconstruct._registry import (
     register_method,
 )
 from btfscan.reconstruct import _linear  # noqa: F401  (registers additive, multiplicative, isotropic)
-from btfscan.reconstruct._linear import PASS_RULES, build_geometry, elevation_pairs
-from btfscan.reconstruct._run import reconstruct
-from btfscan.reconstruct._design import design_study
+from btfscan.reconstruct._linear import PASS_RULES, build_geometry, elevation_pairs, stage_a_stack
+from btfscan.reconstruct._run import reconstruct, to_float16
 
 from btfscan.reconstruct import _model  # noqa: F401  (registers "model")
+from btfscan.reconstruct._fit import fit_model
+from btfscan.reconstruct._reflectance import (
+    MAP_CHANNELS,
+    N_PARAMS,
+    PARAM_NAMES,
+    direction_geometry,
+    evaluate_model,
+    evaluate_model_pairs,
+    maps_to_params,
+    parameter_maps,
+)
 
 __all__ = [
     "EXTRAPOLATIONS",
+    "MAP_CHANNELS",
     "METHODS",
+    "N_PARAMS",
+    "PARAM_NAMES",
     "PASS_RULES",
     "CosinePrepared",
     "LinearPrepared",
     "Prepared",
     "build_geometry",
-    "design_study",
+    "direction_geometry",
     "elevation_pairs",
+    "evaluate_model",
+    "evaluate_model_pairs",
+    "fit_model",
     "get_method",
     "list_methods",
+    "maps_to_params",
+    "parameter_maps",
     "prepare",
     "reconstruct",
     "reconstruct_array",
     "register_method",
+    "stage_a_stack",
+    "to_float16",
 ]
+
+from btfscan.reconstruct._svbrdf_export import export_svbrdf, read_model_maps, target_maps, write_svbrdf  # noqa: E402
+
+__all__ += ["export_svbrdf", "read_model_maps", "target_maps", "write_svbrdf"]

@@ -1,4 +1,4 @@
-"""The two-stage slice reconstruction of SPEC §5 (paper §III, Fig. 2-B; [8]).
+"""The two-stage slice reconstruction (paper §III, Fig. 2-B; [8]; docs/reconstruction.md).
 
 Stage (a), per measured elevation pair p (θi/θv ∈ {30, 65}², axial slice u = α_A,
 diagonal slice w = α_D, u = φi − φv, w = φi + φv): a query (φi, φv) is projected

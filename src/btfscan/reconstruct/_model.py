@@ -1,12 +1,12 @@
-"""The ``model`` reconstruction method (issue 5, item 2).
+"""The ``model`` reconstruction method (docs/model.md).
 
 Per texel: fit the compact physically based model of
-:mod:`btfscan.reconstruct._model_core` (Lambert + anisotropic GGX lobe with its
+:mod:`btfscan.reconstruct._reflectance` (Lambert + anisotropic GGX lobe with its
 own normal, Smith shadowing-masking, Schlick Fresnel + a retro-reflective term)
 to the slice samples, evaluate it at the targets, and add the residual
 (samples − model at the sample directions) reconstructed by a linear method
-("additive" by default), so the measured samples are reproduced (SPEC §5, the
-two-stage linear methods, handle what the model cannot). The fitted parameters
+("additive" by default), so the measured samples are reproduced (the
+two-stage linear methods of paper §III handle what the model cannot). The fitted parameters
 are returned as per-texel maps (an SVBRDF): ``normal``, ``albedo``,
 ``specular``, ``roughness``, ``anisotropy``, ``fresnel_f0``, ``retro``,
 ``retro_width``, ``fit_rms``.
@@ -21,16 +21,49 @@ from __future__ import annotations
 import hashlib
 from typing import Any
 
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
-from btfscan.reconstruct._model_core import csr_scale_add, evaluate_model, fit_model, parameter_maps
+from btfscan.reconstruct._fit import fit_model
+from btfscan.reconstruct._reflectance import evaluate_model, parameter_maps
 from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, prepare, register_method
 
-#: 8-bit clipping level (SPEC §3: consumer camera) for ``saturation="auto"``.
+#: 8-bit clipping level (a consumer camera, paper §IV-A) for ``saturation="auto"``.
 CLIP_LEVEL = 0.99
 
+
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def _csr_scale_add(indptr, indices, data, X, kappa_out, out):
+    """out[t] = kappa_out · out[t] + Σ_j data[j] · X[indices[j]] over CSR row t (float32, in place).
+
+    X (S, N), out (T, N), kappa_out (N,); parallel over target rows t.
+    """
+    T = out.shape[0]
+    N = out.shape[1]
+    for t in nb.prange(T):
+        row = out[t]
+        for n in range(N):
+            row[n] *= kappa_out[n]
+        for j in range(indptr[t], indptr[t + 1]):
+            a = np.float32(data[j])
+            xr = X[indices[j]]
+            for n in range(N):
+                row[n] += a * xr[n]
+
+
+def csr_scale_add(matrix, X: NDArray[np.float32], out: NDArray[np.float32], scale: NDArray | None = None) -> None:
+    """In place: out = scale · out + matrix @ X for a sparse (T, S) ``matrix``, X (S, N), out (T, N).
+
+    ``scale`` (N,) multiplies each column of ``out`` first (1 if None). Memory-bound and
+    parallel: far cheaper than a dense GEMM for the ~30 nonzeros per row of a linear method.
+    """
+    m = matrix.tocsr()
+    n = out.shape[1]
+    k = np.ones(n, dtype=np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32).reshape(n)
+    _csr_scale_add(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64),
+                   np.ascontiguousarray(X, dtype=np.float32), k, out)
 
 
 def explained_variance(samples: NDArray, model: NDArray) -> NDArray[np.float32]:

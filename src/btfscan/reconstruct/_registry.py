@@ -1,4 +1,4 @@
-"""The reconstruction method registry and its front function (SPEC §5, issue 2 part 6).
+"""The reconstruction method registry and its front function (paper §III; docs/reconstruction.md).
 
 A method is a class registered under a name::
 
@@ -14,7 +14,7 @@ S slice samples, float32 (S, h, w, 3), to the T targets, float32 (T, h, w, 3).
 Linear methods return a :class:`LinearPrepared`, whose ``matrix`` is the sparse
 (T, S) map and whose ``apply`` is one dense float32 GEMM on ``block.reshape(S, -1)``.
 
-Cosine handling (issue 5 item 1) is done here, in the front, for every method:
+Cosine handling (docs/reconstruction.md, "Cosine handling") is done here, in the front, for every method:
 samples are divided by cos θi of their own light direction before the method
 sees them and the outputs multiplied by cos θi of the target light direction
 after. For a linear method this folds into the matrix (it stays one map). A

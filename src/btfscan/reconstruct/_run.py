@@ -21,7 +21,7 @@ import numpy as np
 
 from btfscan._errors import BtfscanError
 from btfscan.geometry import btf_directions
-from btfscan.io import create_imageset, open_imageset, write_region
+from btfscan.io import check_output, create_imageset, open_imageset, write_region
 from btfscan.reconstruct._registry import LinearPrepared, Prepared, prepare
 
 #: Output chunk length along the image axis (one view direction's 81 lights).
@@ -137,6 +137,7 @@ def reconstruct(
     progress: bool = True,
     dtype: str = "float16",
     workers: int | None = None,
+    overwrite: bool = False,
     **options: Any,
 ) -> Path:
     """Reconstruct the 81×81 BTF of a slice-set store into ``out_path`` (kind "btf", sampling "utia81").
@@ -145,9 +146,11 @@ def reconstruct(
     one per core), "synchronous", a dask.distributed scheduler address (e.g.
     ``tcp://host:8786``) or a ``distributed.Client``; the workers must see both
     paths. ``block``: texels per tile side (and the output chunk size).
-    ``options`` go to the method (e.g. ``passes="mean"``).
+    ``options`` go to the method (e.g. ``passes="mean"``). An existing store at ``out_path``
+    is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
     """
     src = open_imageset(slice_set_path, kind="slices")
+    check_output(out_path, force=overwrite, kind="imageset")
     b = int(block)
     if b < 1:
         raise BtfscanError(f"block must be a positive number of texels, got {block}")
@@ -182,6 +185,7 @@ def reconstruct(
         pixel_pitch_mm=src.pixel_pitch_mm,
         provenance=provenance,
         chunks=(IMAGE_CHUNK, min(b, h), min(b, w), 3),
+        overwrite=overwrite,
     )
     with writer:
         args_list = [

@@ -1,4 +1,4 @@
-"""The virtual gantry: ``btfscan simulate`` writes a capture folder (issue 3; SPEC §3, paper §IV-A/B).
+"""The virtual gantry: ``btfscan simulate`` writes a capture folder (paper §IV-A/B; docs/capture-format.md).
 
 >>> s = GantrySettings(seconds_per_slice=2, fps=10)
 >>> s.frames_per_slice
@@ -12,6 +12,7 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import time
 from fractions import Fraction
 from pathlib import Path
@@ -26,7 +27,8 @@ from tqdm import tqdm
 
 from btfscan import __version__
 from btfscan._errors import BtfscanError
-from btfscan.io._capture import (
+from btfscan.geometry import DEFAULT_PITCH_MM
+from btfscan.io import (
     Calibration,
     Rig,
     default_chart_path,
@@ -34,7 +36,8 @@ from btfscan.io._capture import (
     save_rig,
     write_truth_frames,
 )
-from btfscan.io._utia_brdf import black_reference_brdf, write_utia_brdf
+from btfscan.io import black_reference_brdf, write_utia_brdf
+from btfscan.io import check_output, commit_output, prepare_output
 from btfscan.simulate._gantry_render import (
     SliceRenderer,
     board_textures,
@@ -66,7 +69,7 @@ class _StandIn:
     seed = 0
 
     @staticmethod
-    def texel_centres(size, pitch_mm=0.0747, origin_mm=(0.0, 0.0)):
+    def texel_centres(size, pitch_mm=DEFAULT_PITCH_MM, origin_mm=(0.0, 0.0)):
         H, W = (size, size) if isinstance(size, int) else size
         X = origin_mm[0] + (np.arange(W) + 0.5 - W / 2) * pitch_mm
         Y = origin_mm[1] + (H / 2 - np.arange(H) - 0.5) * pitch_mm
@@ -233,6 +236,9 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
 
 def _init_worker(settings: GantrySettings, rig: Rig, material: str, root: Path, counter) -> None:
     """Per-process state of a (spawned) render worker, rebuilt from the settings and the seed."""
+    # Ctrl-C reaches the whole process group: the parent alone handles it (ends the pool, removes
+    # the .partial, exits 130), so the workers do not each print a traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # one thread per worker: the workers already fill the cores
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
@@ -344,12 +350,13 @@ def _truth_toml(scene: Scene, material, calib_poses, reference: str | None, elap
 
 
 def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySettings | None = None,
-             progress: bool = True) -> Path:
+             progress: bool = True, overwrite: bool = False) -> Path:
     """Record the eight slices of ``material`` on the virtual gantry into the capture folder ``out_dir``.
 
     Writes ``rig.toml``, ``videos/*.avi``, ``calibration/``, ``targets/`` and (unless
     ``settings.write_truth`` is False) ``truth/`` (docs/capture-format.md). The folder is written
-    under ``<out_dir>.partial`` and renamed at the end.
+    under ``<out_dir>.partial`` and renamed at the end; an existing capture folder (one with
+    ``rig.toml``) is replaced only with ``overwrite``, anything else never (``docs/conventions.md``).
     """
     s = settings or GantrySettings()
     if s.seconds_per_slice <= 0 or s.fps <= 0:
@@ -359,14 +366,10 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
         raise BtfscanError(f"resolution must be even and at least 64x36, got {W}x{H}")
     if s.frames_per_slice < 2:
         raise BtfscanError("a slice needs at least 2 frames (seconds per slice × fps)")
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise BtfscanError(f"{out}: output folder exists and is not empty")
+    out = check_output(out_dir, force=overwrite, kind="capture")
     t_start = time.perf_counter()
     mat = load_material(material, seed=s.seed)
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = prepare_output(out, force=overwrite, kind="capture")
     (tmp / "videos").mkdir(parents=True)
     (tmp / "targets").mkdir()
     rig = make_rig(s)
@@ -434,7 +437,4 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
     finally:
         _STATE.clear()
     bar.close()
-    if out.exists():
-        out.rmdir()
-    os.replace(tmp, out)
-    return out
+    return commit_output(tmp, out, force=overwrite, kind="capture")

@@ -1,11 +1,12 @@
-"""``btfscan simulate``: the virtual gantry (issue 3). Registered by ``btfscan.simulate._cli``."""
+"""``btfscan simulate``: the virtual gantry. Registered by ``btfscan.simulate._cli``."""
 
 from __future__ import annotations
 
 import argparse
 import re
 
-from btfscan._errors import BtfscanError
+from btfscan._errors import UsageError
+from btfscan.cli import add_output_options, print_output
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG
 
 
@@ -20,7 +21,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from btfscan.simulate._gantry import GantrySettings, simulate
 
     if args.truth_size is not None and args.truth_size < 0:
-        raise BtfscanError(f"--truth-size must be >= 0, got {args.truth_size}")
+        raise UsageError(f"--truth-size must be >= 0, got {args.truth_size}")
     kw = dict(seconds_per_slice=args.seconds_per_slice, fps=args.fps, resolution=args.resolution,
               arm_offset_deg=args.arm_offset, seed=args.seed, write_truth=not args.no_truth,
               workers=args.workers)
@@ -28,15 +29,15 @@ def _simulate(args: argparse.Namespace) -> int:
         kw["truth_size"] = args.truth_size
     if args.shade_step is not None:
         if args.shade_step < 0:
-            raise BtfscanError(f"--shade-step must be >= 0 degrees, got {args.shade_step}")
+            raise UsageError(f"--shade-step must be >= 0 degrees, got {args.shade_step}")
         kw["shade_step_deg"] = args.shade_step
     if args.supersample is not None:
         if args.supersample < 1:
-            raise BtfscanError(f"--supersample must be >= 1, got {args.supersample}")
+            raise UsageError(f"--supersample must be >= 1, got {args.supersample}")
         kw["render_supersample"] = args.supersample
-    path = simulate(args.material, args.out, settings=GantrySettings(**kw), progress=not args.quiet)
-    if not args.quiet:
-        print(path)
+    path = simulate(args.material, args.out, settings=GantrySettings(**kw), progress=not args.quiet,
+                    overwrite=args.force)
+    print_output(path)
     return 0
 
 
@@ -44,7 +45,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate",
         help="record the eight slice videos of a material on the virtual gantry (a capture folder)",
-        description="Simulate the portable gantry (SPEC §3): eight M-JPEG videos, a calibration recording, "
+        description="Simulate the portable gantry (paper §IV-A): eight M-JPEG videos, a calibration recording, "
         "rig.toml, targets/ and (unless --no-truth) truth/. Format: docs/capture-format.md.",
     )
     p.add_argument("material", help="material name (see `btfscan materials`)")
@@ -65,5 +66,5 @@ def register(subparsers) -> None:
                    "its pixel (default 1; 2 removes most aliasing of sub-pixel texture such as fabric38's "
                    "fibres, at ~4.6x the shading time of each key frame)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or output path")
+    add_output_options(p, what="capture folder (one with rig.toml)")
     p.set_defaults(func=_simulate)

@@ -19,8 +19,9 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from btfscan.io._capture import load_chart
-from btfscan.io._utia_brdf import UtiaBrdf
+from btfscan.colour import srgb_decode, srgb_encode
+from btfscan.geometry import DEFAULT_PITCH_MM
+from btfscan.io import UtiaBrdf, load_chart
 from btfscan.simulate._gantry_scene import (
     Scene,
     SliceTruth,
@@ -40,7 +41,7 @@ EDGE_BAND_MM = 0.6
 def encode_response(v: NDArray, response: str) -> NDArray:
     v = np.clip(np.asarray(v, np.float64), 0.0, 1.0)
     if response == "srgb":
-        return np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1 / 2.4) - 0.055)
+        return srgb_encode(v, dtype=np.float64)
     if response == "gamma2.2":
         return np.power(v, 1 / 2.2)
     return v
@@ -50,7 +51,7 @@ def decode_response(e: NDArray, response: str) -> NDArray:
     """Inverse of :func:`encode_response` for values in [0, 1]."""
     e = np.clip(np.asarray(e, np.float64), 0.0, 1.0)
     if response == "srgb":
-        return np.where(e <= 0.04045, e / 12.92, np.power((e + 0.055) / 1.055, 2.4))
+        return srgb_decode(e, dtype=np.float64)
     if response == "gamma2.2":
         return np.power(e, 2.2)
     return e
@@ -352,7 +353,7 @@ class SliceRenderer:
         self.b_p = 2 * self.b_half / self.alb.shape[1]
         self.border_value = (float(s.base_albedo),) * 3 + (0.0,)
         # sample texture grid (material frame), about one camera pixel per texel
-        self.s_p = float(s.render_pitch_mm or max(0.0747, min(1.0 / px_per_mm, 1.0)))
+        self.s_p = float(s.render_pitch_mm or max(DEFAULT_PITCH_MM, min(1.0 / px_per_mm, 1.0)))
         rig = scene.rig
         half_s = rig.board.sample_size_mm / 2 + s.sample_margin_mm
         n = int(math.ceil(2 * half_s / self.s_p))

@@ -1,4 +1,4 @@
-"""Scene of the virtual gantry: settings, the true (hidden) rig, camera and light poses (SPEC §3).
+"""Scene of the virtual gantry: settings, the true (hidden) rig, camera and light poses (paper §IV-A; docs/capture-format.md).
 
 Board frame (mm): origin on the rotation axis in the border plane, +z up, +y towards the dot.
 Camera poses follow OpenCV: X_cam = R·X_board + t, x right, y down, z forward (optical axis).
@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, vectors_to_angles, wrap_degrees
-from btfscan.io._capture import Rig, SliceEntry
+from btfscan.io import Rig, SliceEntry
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
-"""Sparse slice sets sampled from a known material or a dense BTF (issue 2 part 5).
+"""Sparse slice sets sampled from a known material or a dense BTF (paper §III, §V).
 
 The paper's "sparse reference" path (its Fig. 6, middle column): the eight
-rig slices (SPEC §3), each with the 30 camera azimuths of SPEC §4 step 1:
+rig slices (``docs/conventions.md``), each with the 30 camera azimuths of paper §IV-C:
 
 * 24 at 15° steps (0, 15, …, 345);
 * the two brightest positions of the sequence: the slice is scanned at 1° steps
@@ -31,9 +31,15 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from btfscan._errors import BtfscanError
-from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, MEASURED_ELEVATIONS_DEG, SliceSpec, rig_slices, utia81
+from btfscan.geometry import (
+    DEFAULT_ARM_OFFSET_DEG,
+    DEFAULT_PITCH_MM,
+    MEASURED_ELEVATIONS_DEG,
+    SliceSpec,
+    rig_slices,
+    utia81,
+)
 
-DEFAULT_PITCH_MM = 0.0747
 GRID_STEP_DEG = 15.0
 #: Minimum separation of the two brightest positions of a slice (degrees).
 BRIGHTEST_SEPARATION_DEG = 10.0
@@ -50,7 +56,7 @@ class _Evaluable(Protocol):
 
 
 def choose_azimuths(brightness: ArrayLike) -> NDArray[np.float64]:
-    """The 30 camera azimuths of one slice from its brightness at φv = 0, 1, …, 359° (SPEC §4 step 1).
+    """The 30 camera azimuths of one slice from its brightness at φv = 0, 1, …, 359° (paper §IV-C).
 
     Returns them sorted: 24 grid azimuths, the two brightest off-grid
     positions (≥ 10° apart) and four frames beside them.
@@ -146,7 +152,12 @@ def btf_interpolation_map(directions: ArrayLike) -> sp.csr_matrix:
 # --- sources -------------------------------------------------------------------------------------
 
 
-class _MaterialSource:
+class MaterialSource:
+    """A material as a source of sparse slices: ``brightness(directions)`` is the mean value of a
+    coarse crop per direction row (the brightness scan that picks the azimuths, paper §IV-A), and
+    ``write(directions, writer, progress)`` evaluates the full crop into an image-set writer.
+    """
+
     def __init__(self, material: _Evaluable, size: int, pitch_mm: float, label: str, supersample: int = 1):
         self.material, self.size, self.pitch_mm, self.label = material, size, pitch_mm, label
         self.supersample = int(supersample)
@@ -231,7 +242,7 @@ class _BtfSource:
 
 def _open_source(source: Any, size: int | None, pitch_mm: float, seed: int, supersample: int = 1):
     if hasattr(source, "evaluate"):
-        return _MaterialSource(source, int(size or DEFAULT_SIZE), pitch_mm, getattr(source, "name", repr(source)),
+        return MaterialSource(source, int(size or DEFAULT_SIZE), pitch_mm, getattr(source, "name", repr(source)),
                                supersample)
     if isinstance(source, (str, os.PathLike)):
         p = Path(source)
@@ -241,7 +252,7 @@ def _open_source(source: Any, size: int | None, pitch_mm: float, seed: int, supe
             return _BtfSource(p, size)
         from btfscan.materials import get_material
 
-        return _MaterialSource(get_material(str(source), seed=seed), int(size or DEFAULT_SIZE), pitch_mm, str(source),
+        return MaterialSource(get_material(str(source), seed=seed), int(size or DEFAULT_SIZE), pitch_mm, str(source),
                                supersample)
     raise BtfscanError(f"sparse source must be a material name, a dense BTF store or a material object, got {source!r}")
 
@@ -265,8 +276,9 @@ def sparse_slices(
     progress: bool = True,
     dtype: str = "float32",
     supersample: int = 1,
+    overwrite: bool = False,
 ) -> Path:
-    """Write the 240-image sparse slice set of ``source`` (SPEC §4 step 1) to ``out_path``.
+    """Write the 240-image sparse slice set of ``source`` (paper §IV-C) to ``out_path``.
 
     ``supersample`` s > 1 (material sources): each texel is the mean of s×s points over its
     area, like a reference written with the same ``supersample`` (``materials.write_reference``).
@@ -274,9 +286,12 @@ def sparse_slices(
     ``source``: a material name (see ``btfscan materials``), a material object
     with ``evaluate``, or a path to a dense BTF store (kind "btf", sampling
     "utia81"; ``size`` then crops its centre). Returns the store's path
-    (kind "slices", sampling "slices", with ``slice_index`` and ``slices``).
+    (kind "slices", sampling "slices", with ``slice_index`` and ``slices``). An existing
+    store at ``out_path`` is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
     """
-    from btfscan.io import create_imageset
+    from btfscan.io import check_output, create_imageset
+
+    check_output(out_path, force=overwrite, kind="imageset")
 
     if size is not None and int(size) < 1:
         raise BtfscanError(f"--size must be a positive number of texels, got {size}")
@@ -298,7 +313,7 @@ def sparse_slices(
             "elevations": [float(e) for e in elevations],
             "seed": int(seed),
             "sampling": "24 at 15 deg + 2 brightest + 4 at 1 deg beside them, per slice",
-            "interpolation": "exact (material)" if isinstance(src, _MaterialSource) else "barycentric on the UTIA directions",
+            "interpolation": "exact (material)" if isinstance(src, MaterialSource) else "barycentric on the UTIA directions",
         },
     }
     with create_imageset(
@@ -313,6 +328,7 @@ def sparse_slices(
         provenance=provenance,
         slice_index=idx,
         slices=slices,
+        overwrite=overwrite,
     ) as writer:
         src.write(dirs, writer, progress)
     return writer.path

@@ -1,7 +1,7 @@
-"""Rig design study (issue 5 item 4): reconstruction quality against the arm offset α.
+"""Rig design study (docs/model.md): reconstruction quality against the arm offset α.
 
 For each reference material the sparse slice samples are taken exactly as
-``btfscan sparse`` takes them (:func:`btfscan.reconstruct._model_compare.material_sample_sets`,
+``btfscan sparse`` takes them (:func:`btfscan.studies.material_sample_sets`,
 one batched brightness scan for all α), reconstructed in memory by the chosen
 method(s) and scored against the exact dense reference (computed once per
 material: it does not depend on the rig). Optionally the two measured
@@ -29,51 +29,15 @@ import numpy as np
 
 from btfscan._errors import BtfscanError
 from btfscan.geometry import MEASURED_ELEVATIONS_DEG, btf_directions
+from btfscan.materials import get_material
+from btfscan.reconstruct import prepare
+from btfscan.studies._samples import check_settings, material_sample_sets, numba_threads, score
 
 #: α values swept by default (degrees).
 DEFAULT_ALPHAS: tuple[float, ...] = tuple(float(a) for a in range(60, 181, 15))
 #: Elevation pairs swept by ``--elevations``.
-DEFAULT_ELEVATION_PAIRS: tuple[tuple[float, float], ...] = ((30.0, 65.0), (25.0, 60.0), (35.0, 70.0), (30.0, 60.0))
+DEFAULT_ELEVATION_PAIRS: tuple[tuple[float, float], ...] = (MEASURED_ELEVATIONS_DEG, (25.0, 60.0), (35.0, 70.0), (30.0, 60.0))
 METRICS = ("psnr_linear_db", "psnr_db", "ssim")
-
-
-def _check(alphas, elevation_pairs, materials, methods, size) -> tuple[list[float], list, list[str], list[str]]:
-    from btfscan.materials import get_material, list_materials
-    from btfscan.reconstruct import get_method
-
-    al = []
-    for a in alphas:
-        try:
-            v = float(a)
-        except (TypeError, ValueError):
-            raise BtfscanError(f"arm offset α must be a number, got {a!r}") from None
-        if not (math.isfinite(v) and 0.0 <= v < 360.0):
-            raise BtfscanError(f"arm offset α must lie in [0, 360) degrees, got {a!r}")
-        al.append(v)
-    if not al:
-        raise BtfscanError("give at least one arm offset α")
-    if len(set(al)) != len(al):
-        raise BtfscanError(f"arm offsets repeat: {al}")
-    pairs = []
-    for p in elevation_pairs:
-        try:
-            lo, hi = (float(x) for x in p)
-        except (TypeError, ValueError):
-            raise BtfscanError(f"an elevation pair needs two numbers, got {p!r}") from None
-        if not (0.0 < lo < hi < 90.0):
-            raise BtfscanError(f"elevations must satisfy 0 < low < high < 90 degrees, got {p!r}")
-        pairs.append((lo, hi))
-    if not pairs:
-        raise BtfscanError("give at least one elevation pair")
-    names = list(materials) if materials else [n for n, d in list_materials() if not d.startswith("analytic")]
-    for n in names:
-        get_material(n)  # BtfscanError listing the known names
-    meths = list(methods) if methods else ["model"]
-    for m in meths:
-        get_method(m)
-    if int(size) < 7:
-        raise BtfscanError(f"size must be at least 7 texels (the SSIM window), got {size}")
-    return al, pairs, names, meths
 
 
 def design_study(
@@ -96,11 +60,7 @@ def design_study(
     linear PSNRs (numba on ``threads`` threads: 1 is fastest for these small
     crops). The result also holds ``recommended`` (see the module docstring) and the settings.
     """
-    from btfscan.materials import get_material
-    from btfscan.reconstruct._model_compare import material_sample_sets, numba_threads, score
-    from btfscan.reconstruct._registry import prepare
-
-    al, pairs, names, meths = _check(alphas, elevation_pairs, materials, methods, size)
+    al, pairs, names, meths = check_settings(alphas, elevation_pairs, materials, methods, size)
     t0 = time.perf_counter()
     per: dict[tuple, dict[str, dict]] = {}
     with numba_threads(threads):

@@ -1,4 +1,4 @@
-"""Accuracy of ``btfscan process`` against a simulated capture's truth (issue 4 targets).
+"""Accuracy of ``btfscan process`` against a simulated capture's truth (docs/processing.md).
 
 ``btfscan process-accuracy CAPTURE --slices SLICES.zarr [--docs docs/processing.md]`` compares
 the slice set with ``CAPTURE/truth/`` and, with ``--docs``, writes the table between the markers
@@ -8,7 +8,6 @@ the slice set with ``CAPTURE/truth/`` and, with ``--docs``, writes the table bet
 from __future__ import annotations
 
 import os
-import re
 import shutil
 from pathlib import Path
 
@@ -16,7 +15,20 @@ import cv2
 import numpy as np
 
 from btfscan._errors import BtfscanError
+from btfscan.evaluate import evaluate
 from btfscan.geometry import circular_difference
+from btfscan.io import (
+    load_capture,
+    load_truth,
+    open_imageset,
+    read_markdown_block,
+    write_imageset,
+    write_markdown_block,
+)
+from btfscan.materials import get_material, write_reference
+from btfscan.process import SamplePlane, projection_map
+from btfscan.reconstruct import reconstruct
+from btfscan.simulate import sparse_slices
 
 TARGETS = {
     "theta_v_rms_deg": 0.5,
@@ -41,8 +53,6 @@ def _with_truth(capture_dir: str | os.PathLike, slices_path: str | os.PathLike):
     truth/frames.csv of every image of the slice set (by slice name and frame index)."""
     import zarr
 
-    from btfscan.io import load_capture, load_truth, open_imageset
-
     cap = load_capture(capture_dir)
     if cap.truth is None:
         raise BtfscanError(f"{cap.root}: no truth/ folder (only simulated captures can be checked)")
@@ -62,8 +72,6 @@ def _with_truth(capture_dir: str | os.PathLike, slices_path: str | os.PathLike):
 
 def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> dict:
     """Metrics of a processed slice set against the capture's truth (see :data:`TARGETS`)."""
-    from btfscan.process._register import SamplePlane, projection_map
-
     cap, meta, cols, ds, g, frames, rows = _with_truth(capture_dir, slices_path)
     meas = np.asarray(g["measured_directions"][...])
     kscale = np.asarray(g["exposure_factor"][...])
@@ -128,7 +136,10 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
     }
 
 
-FULL_LENGTH_FRAMES = 900  # issue 4's targets are for full-length captures (8 × 900 frames)
+#: Markers of the generated accuracy table in a docs page.
+START, END = "<!-- accuracy:start -->", "<!-- accuracy:end -->"
+
+FULL_LENGTH_FRAMES = 900  # the accuracy targets are for full-length captures (8 × 900 frames)
 
 
 def target_summary(r: dict) -> str | None:
@@ -157,7 +168,7 @@ def target_summary(r: dict) -> str | None:
 _HEADER = ["| capture | θv RMS ° | φv RMS ° | corners RMS px | height err mm | exposure resid. % | ΔE2000 | "
            "θi RMS ° (rig) | PSNR gap dB, area texels (sparse vs process) | gap dB, point texels | process s |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
-_TARGET = "| target (issue 4) | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 1.5 | – | ≤ 90 (full size) |"
+_TARGET = "| target | ≤ 0.5 | ≤ 0.5 | ≤ 0.5 | ≤ 0.05 | ≤ 2 | ≤ 2 | – | ≤ 1.5 | – | ≤ 90 (full size) |"
 
 
 def format_row(name: str, r: dict) -> str:
@@ -176,30 +187,20 @@ def format_table(results: dict[str, dict], *, command: str) -> str:
 
 def write_docs_table(docs: str | os.PathLike, name: str, result: dict, *, command: str) -> Path:
     """Add or replace the row ``name`` of the accuracy table in ``docs`` (between the markers)."""
-    p = Path(docs)
-    text = p.read_text() if p.exists() else ""
     rows: dict[str, str] = {}
-    m = re.search(r"<!-- accuracy:start -->(.*?)<!-- accuracy:end -->", text, flags=re.S)
-    if m:
-        for line in m.group(1).splitlines():
-            if line.startswith("| ") and not line.startswith("| capture") and not line.startswith("| target"):
-                rows[line.split("|")[1].strip()] = line
+    for line in (read_markdown_block(docs, start=START, end=END) or "").splitlines():
+        if line.startswith("| ") and not line.startswith("| capture") and not line.startswith("| target"):
+            rows[line.split("|")[1].strip()] = line
     rows[name] = format_row(name, result)
     body = "\n".join([f"Rows written by `{command}` (one row per capture; see the commands above).", "",
                       *_HEADER, *rows.values(), _TARGET])
-    block = f"<!-- accuracy:start -->\n{body}\n<!-- accuracy:end -->"
-    if m:
-        text = text[: m.start()] + block + text[m.end():]
-    else:
-        text = text.rstrip() + "\n\n## Accuracy against the simulator's truth\n\n" + block + "\n"
-    p.write_text(text)
-    return p
+    return write_markdown_block(docs, body, start=START, end=END, heading="## Accuracy against the simulator's truth")
 
 
 def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, work_dir: str | os.PathLike, *,
                method: str = "additive", texels: str = "area", progress: bool = False) -> dict:
     """PSNR of the BTF reconstructed from ``process(simulate(M))`` and from ``sparse(M)``, both
-    against M's reference BTF at the capture's reference size (issue 4: within 1.5 dB).
+    against M's reference BTF at the capture's reference size (target: within 1.5 dB).
 
     ``texels="area"`` (default): every texel of the reference and of the sparse path is the mean
     over its area (about one point per crop pixel, at most 8×8 per texel; written into ``work_dir``), and the
@@ -212,11 +213,6 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     """
     import tomllib
 
-    from btfscan.evaluate import evaluate
-    from btfscan.io import load_capture, open_imageset, write_imageset
-    from btfscan.materials import get_material, write_reference
-    from btfscan.reconstruct import reconstruct
-    from btfscan.simulate import sparse_slices
 
     if texels not in ("area", "point"):
         raise BtfscanError(f"texels must be 'area' or 'point', got {texels!r}")
@@ -244,7 +240,7 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
             shutil.rmtree(tmp, ignore_errors=True)
             write_reference(material, tmp, size=n, pitch_mm=pitch, seed=seed, supersample=ss, progress=progress)
             tmp.rename(ref_path)
-        imgs = _area_resample(ds, n, pitch)
+        imgs = area_resample(ds, n, pitch)
     else:
         c = (np.arange(n) + 0.5 - n / 2) * pitch  # reference texel centres (mm)
         u = c / ds.pixel_pitch_mm + ds.width / 2 - 0.5
@@ -256,13 +252,14 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
                          for k in range(ds.n_images)])
     imgs = np.clip(imgs, 0.0, None)
     small = write_imageset(work / "processed-small.zarr", imgs, ds.directions, kind="slices", sampling="slices",
-                           slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32")
+                           slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32",
+                           overwrite=True)
     alpha = ds.slices[0].arm_offset
     sp = sparse_slices(material, work / "sparse.zarr", size=n, arm_offset=alpha, pitch_mm=pitch, seed=seed,
-                       supersample=ss, progress=progress)
+                       supersample=ss, progress=progress, overwrite=True)
     out = {}
     for name, src in (("process", small), ("sparse", sp)):
-        btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress)
+        btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress, overwrite=True)
         r = evaluate(ref_path, btf, progress=progress)
         out[f"psnr_{name}_db"] = float(r["psnr_db"])
     out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
@@ -271,7 +268,7 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     return out
 
 
-def _area_resample(ds, n: int, pitch: float) -> np.ndarray:
+def area_resample(ds, n: int, pitch: float) -> np.ndarray:
     """The slice set's images averaged over the area of each of the n² texels of pitch ``pitch``
     centred on the crop: (N, n, n, 3) float32."""
     extent = n * pitch
@@ -315,8 +312,6 @@ def model_images(capture_dir: str | os.PathLike, slices_path: str | os.PathLike,
     over each texel's area (``supersample``² points), what an ideal sensor of the crop's pitch
     integrates. All (H, W, 3) float64.
     """
-    from btfscan.materials import get_material
-
     cap, meta, cols, ds, _, _, rows = _with_truth(capture_dir, slices_path)
     if images is None:
         # the image nearest φv = 0° of each slice (a grid image: on the grid unless the frames

@@ -1,8 +1,8 @@
-"""In-memory comparison of reconstruction methods against a dense reference (issue 5, item 3 core).
+"""In-memory comparison of reconstruction methods against a dense reference (docs/model.md).
 
 For a reference material (``btfscan.materials``) or the analytic population of
-:mod:`btfscan.reconstruct._model_population`, the 240 sparse slice samples are
-taken exactly as ``btfscan sparse`` takes them (SPEC §4 step 1: 24 azimuths at
+the analytic population (``btfscan.studies``), the 240 sparse slice samples are
+taken exactly as ``btfscan sparse`` takes them (paper §IV-C: 24 azimuths at
 15° + the two brightest + four beside them, per slice), every method
 reconstructs the 6561 UTIA outputs, and each is scored against the exact
 reference values: PSNR on linear values, the mean over images of per-image
@@ -13,7 +13,6 @@ extrapolated).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -22,10 +21,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from btfscan.evaluate._evaluate import GROUPS, elevation_group
-from btfscan.evaluate._metrics import image_errors, psnr_from_mse
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, MEASURED_ELEVATIONS_DEG, btf_directions, rig_slices
-from btfscan.reconstruct._registry import prepare
+from btfscan.io import write_markdown_block
+from btfscan.materials import get_material, list_materials
+from btfscan.reconstruct import prepare
+from btfscan.studies._population import KINDS, evaluate_population, population, rig_sample_directions
+from btfscan.studies._samples import (
+    check_settings,
+    material_sample_sets,
+    material_samples,
+    numba_threads,
+    score,
+)
 
 #: (label, method, options) rows of the default comparison.
 DEFAULT_METHODS: tuple[tuple[str, str, dict], ...] = (
@@ -34,119 +41,6 @@ DEFAULT_METHODS: tuple[tuple[str, str, dict], ...] = (
     ("model", "model", {}),
     ("model-noresidual", "model", {"residual": False}),
 )
-
-
-@contextlib.contextmanager
-def numba_threads(n: int | None = 1):
-    """Run numba's parallel kernels on ``n`` threads inside the block (None: leave as is).
-
-    The comparison and the design study make thousands of tiny kernel calls (one per view
-    direction of the brightness scan, a few dozen texels each): there, thread start-up and
-    spinning cost far more than they gain, worst on a loaded machine (measured ≈ 80× slower
-    with 2 threads than with 1 under load)."""
-    if n is None:
-        yield
-        return
-    import numba
-
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
-
-
-def material_samples(
-    material: Any,
-    *,
-    size: int,
-    arm_offset: float = DEFAULT_ARM_OFFSET_DEG,
-    reference: bool = True,
-    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
-) -> tuple:
-    """Sparse samples (S, size, size, 3), directions, slice index, slices and the dense reference
-    (6561, size, size, 3), or None without ``reference``."""
-    (s, d, k, sl), = material_sample_sets(material, size=size, arm_offsets=[arm_offset], elevations=elevations)
-    ref = np.asarray(material.evaluate(btf_directions(), size=int(size)), dtype=np.float32) if reference else None
-    return s, d, k, sl, ref
-
-
-def material_sample_sets(
-    material: Any,
-    *,
-    size: int,
-    arm_offsets: Sequence[float],
-    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
-) -> list[tuple]:
-    """[(samples, directions, slice_index, slices)] for several arm offsets at once, exactly as
-    ``btfscan sparse`` takes them from a material, with one batched brightness scan.
-
-    The camera (view) directions of a slice do not depend on α, and a material shades all
-    lights of one view together, so scanning every α in one call costs little more than one α.
-    """
-    from btfscan.simulate._sparse import _MaterialSource, choose_azimuths, slice_directions
-
-    alphas = [float(a) for a in arm_offsets]
-    el = (float(elevations[0]), float(elevations[1]))
-    per = [rig_slices(arm_offset=a, elevations=el) for a in alphas]
-    src = _MaterialSource(material, int(size), 0.0747, getattr(material, "name", "material"))
-    scan = np.arange(360.0)
-    # (slice, φv, α, 4), view-major so that each evaluation chunk shares its views across α
-    d = np.stack([np.stack([s.directions(scan) for s in sl], axis=0) for sl in per], axis=2)
-    n_s, n_a = d.shape[0], d.shape[2]
-    with numba_threads(1):
-        bright = src.brightness(d.reshape(-1, 4)).reshape(n_s, 360, n_a)
-    geo = []
-    for j, sl in enumerate(per):
-        dirs, idx = slice_directions(sl, [choose_azimuths(bright[i, :, j]) for i in range(n_s)])
-        geo.append((dirs, idx, sl))
-    allx = np.asarray(material.evaluate(np.concatenate([g[0] for g in geo]), size=int(size)), dtype=np.float32)
-    out, o = [], 0
-    for dirs, idx, sl in geo:
-        out.append((allx[o : o + len(dirs)], dirs, idx, sl))
-        o += len(dirs)
-    return out
-
-
-def groups_of(targets: NDArray, elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG) -> NDArray:
-    """Elevation group per target (0 measured, 1 interpolated, 2 extrapolated) as ``btfscan evaluate``
-    defines them, for the rig's measured ``elevations`` (the evaluator's own rule at the default)."""
-    el = (float(elevations[0]), float(elevations[1]))
-    if np.allclose(sorted(el), sorted(MEASURED_ELEVATIONS_DEG)):
-        return elevation_group(targets[:, 0], targets[:, 2])
-    lo, hi, tol = min(el), max(el), 1e-3
-    ti, tv = targets[:, 0], targets[:, 2]
-    meas = lambda t: np.any(np.abs(t[:, None] - np.asarray(el)[None, :]) < tol, axis=1)  # noqa: E731
-    inside = (ti >= lo - tol) & (ti <= hi + tol) & (tv >= lo - tol) & (tv <= hi + tol)
-    g = np.full(ti.shape, 2, dtype=np.int64)
-    g[inside] = 1
-    g[meas(ti) & meas(tv)] = 0
-    return g
-
-
-def score(
-    ref: NDArray,
-    rec: NDArray,
-    targets: NDArray | None = None,
-    *,
-    elevations: tuple[float, float] = MEASURED_ELEVATIONS_DEG,
-    ssim: bool = True,
-) -> dict[str, float]:
-    """PSNR (linear and sRGB: mean over images of per-image PSNR, peak 1) and SSIM, overall and
-    per elevation group, as ``btfscan evaluate`` defines them."""
-    t = btf_directions() if targets is None else targets
-    mse_s, mse_l, ss = image_errors(np.asarray(ref, np.float32), np.asarray(rec, np.float32), ssim=ssim)
-    p_l = psnr_from_mse(mse_l)
-    p_s = psnr_from_mse(mse_s)
-    out = {"psnr_linear_db": float(np.mean(p_l)), "psnr_db": float(np.mean(p_s)),
-           "ssim": float(np.mean(ss)) if ssim else float("nan")}
-    g = groups_of(t, elevations)
-    for k, name in enumerate(GROUPS):
-        sel = g == k
-        out[f"psnr_linear_{name}_db"] = float(np.mean(p_l[sel])) if np.any(sel) else float("nan")
-        out[f"psnr_{name}_db"] = float(np.mean(p_s[sel])) if np.any(sel) else float("nan")
-    return out
 
 
 def compare_methods(
@@ -181,8 +75,6 @@ def compare_materials(
     seed: int = 0,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """{material: {label: scores}} for reference materials (default: the seven textured ones)."""
-    from btfscan.materials import get_material, list_materials
-
     if names is None:
         names = [n for n, d in list_materials() if not d.startswith("analytic")]
     out = {}
@@ -196,8 +88,6 @@ def compare_materials(
 
 def population_samples(*, count_per_kind: int = 8, seed: int = 3, arm_offset: float = DEFAULT_ARM_OFFSET_DEG):
     """The analytic population as a (S, kinds, count, 3) "image" set, its geometry and reference."""
-    from btfscan.reconstruct._model_population import KINDS, evaluate_population, population, rig_sample_directions
-
     dirs, idx = rig_sample_directions(arm_offset=arm_offset)
     pop = population(count_per_kind, seed=seed)
     x = evaluate_population(pop, dirs).reshape(len(dirs), len(KINDS), count_per_kind, 3)
@@ -237,11 +127,8 @@ def run_comparison(
     """Every method (with and without cosine handling) on every material and the analytic population at
     every α, scored against the exact reference: {"settings", "results": {"alpha_A": {set: {label: scores}}}}.
     """
-    from btfscan.materials import get_material, list_materials
-    from btfscan.reconstruct._design import _check
-
     names = list(materials) if materials else [n for n, d in list_materials() if not d.startswith("analytic")]
-    al, _, names, _ = _check(alphas, [MEASURED_ELEVATIONS_DEG], names, [m for _, m, _ in methods], size)
+    al, _, names, _ = check_settings(alphas, [MEASURED_ELEVATIONS_DEG], names, [m for _, m, _ in methods], size)
     rows = [(f"{lab}{'+cos' if c else ''}", m, o, c) for lab, m, o in methods for c in cosine]
     results: dict[str, dict] = {f"alpha_{a:g}": {} for a in al}
     t0 = time.perf_counter()
@@ -338,26 +225,5 @@ def update_markdown(path, body: str, *, heading: str = "### Generated comparison
                     command: str | None = None) -> None:
     """Replace the generated block between :data:`BEGIN_MARK` and :data:`END_MARK` in ``path`` (append a
     new section with ``heading`` when the markers are absent)."""
-    from pathlib import Path
-
-    p = Path(path)
-    text = p.read_text() if p.exists() else ""
-    block = BEGIN_MARK + "\n\n" + (f"    {command}\n\n" if command else "") + body + "\n" + END_MARK
-    if BEGIN_MARK in text and END_MARK in text:
-        a = text.index(BEGIN_MARK)
-        b = text.index(END_MARK) + len(END_MARK)
-        text = text[:a] + block + text[b:]
-    else:
-        text = text.rstrip("\n") + f"\n\n{heading}\n\n" + block + "\n"
-    p.write_text(text)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Same as ``btfscan compare-methods``."""
-    from btfscan.cli import main as cli_main
-
-    return cli_main(["compare-methods", *(argv or [])])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(__import__("sys").argv[1:]))
+    text = "\n" + (f"    {command}\n\n" if command else "") + body
+    write_markdown_block(path, text, start=BEGIN_MARK, end=END_MARK, heading=heading)

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from btfscan.process._register import BoardLayout, SamplePlane
+from btfscan.colour import srgb_decode, srgb_encode
+from btfscan.process import BoardLayout, SamplePlane
 
 
 def look_at_pose(theta_v: float, phi_v: float, distance_mm: float, *, roll_deg: float = 0.0,
@@ -150,15 +151,13 @@ def noise_texture(seed: int = 0, *, cells: int = 64, extent_mm: float = 30.0, sm
 
 
 def to_srgb8(linear: NDArray) -> NDArray[np.uint8]:
-    x = np.clip(linear, 0, 1)
-    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.rint(s * 255).astype(np.uint8)
+    """Linear values, clipped to [0, 1], as 8-bit sRGB."""
+    return np.rint(srgb_encode(linear, dtype=np.float64) * 255).astype(np.uint8)
 
 
 def from_srgb8(img: NDArray) -> NDArray[np.float32]:
     """8-bit sRGB-encoded values to linear float32."""
-    s = np.asarray(img, np.float32) / 255.0
-    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return srgb_decode(np.asarray(img, np.float32) / 255.0, dtype=np.float32)
 
 
 def checkerboard_view(K, dist, rvec, tvec, *, width, height, pattern=(9, 6), square_mm=10.0, ss=2) -> NDArray[np.uint8]:
@@ -207,10 +206,9 @@ def write_synthetic_capture(
 
     import av
 
-    from btfscan.io import default_rig, load_chart, save_rig, write_utia_brdf
-    from btfscan.io._capture import Board, Camera, default_chart_path
-    from btfscan.io._utia_brdf import UtiaBrdf
-    from btfscan.process._photometric import led_irradiance
+    from btfscan.io import Board, Camera, UtiaBrdf, default_chart_path, default_rig, load_chart, save_rig
+    from btfscan.io import write_utia_brdf
+    from btfscan.process import led_irradiance
 
     root = Path(root)
     (root / "videos").mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,241 @@
+"""Per-slice stage 1: scan the video and choose its frames with the measured rotation (paper §IV-C).
+
+:func:`select_stage` runs, for one slice, the reduced-size scan of every frame (brightness,
+sharpness, saturation; cached) and the frame choice at the nominal rotation, the border
+and pose of each chosen frame, the rotation fitted to the measured azimuths and the choice
+repeated with it (frames already measured are reused; cached). Its result is a
+:class:`SliceSelection`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from btfscan._errors import BtfscanError
+from btfscan.geometry import circular_difference
+from btfscan.process._cache import StageCache, stage_key
+from btfscan.process._calib import CameraModel, Undistorter
+from btfscan.process._frames import (
+    FrameScan,
+    FrameSelection,
+    RotationModel,
+    VideoInfo,
+    fit_rotation,
+    iter_frames,
+    scan_video,
+    select_frames,
+)
+from btfscan.process._register import BoardLayout, camera_centre, detect_border, solve_pose
+from btfscan.process._settings import SELECT_KEYS, ProcessSettings, search_window
+
+
+@dataclass
+class FrameGeometry:
+    """Border corners, pose and camera azimuth (board frame) of one measured frame."""
+
+    frame: int
+    corners: np.ndarray  # (4, 2) undistorted px
+    rvec: np.ndarray
+    tvec: np.ndarray
+    phi_v_board: float
+
+
+def _rotated_pose(rvec, tvec, dphi_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pose of a camera moved by ``dphi_deg`` of arm azimuth about the board's z axis."""
+    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64))
+    a = np.radians(dphi_deg)
+    Rz = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])  # Rz(−Δφ)
+    rv, _ = cv2.Rodrigues(R @ Rz)
+    return rv.ravel(), np.asarray(tvec, np.float64)
+
+
+def frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None) -> FrameGeometry | str:
+    """Border, pose and camera azimuth of frame ``k`` (or the reason it failed). ``predict(frame)``,
+    the azimuth expected from the arm's rotation, settles an ambiguous orientation dot. ``near``:
+    (rvec, tvec, Δφ) of a measured frame Δφ of azimuth away, whose corners moved by the rotation
+    seed a faster search (the full search runs if they miss)."""
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    det = None
+    if near is not None:  # undistort and search only the border's neighbourhood
+        rv, tv = _rotated_pose(*near)
+        hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
+        hint = hint.reshape(4, 2)
+        pad = 24
+        x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
+        x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
+        if x1 <= und.camera.width and y1 <= und.camera.height:
+            roi = und.region(gray, x0, y0, x1, y1)
+            try:
+                d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
+                det = replace(d, corners=d.corners + [x0, y0])
+            except BtfscanError:
+                det = None
+    try:
+        if det is None:
+            det = detect_border(und(gray), layout, cam.K, label=f"{label} frame {k}",
+                                allow_ambiguous=predict is not None)
+    except BtfscanError as exc:
+        return str(exc)
+    options = [det.corners] if det.alternative is None else [det.corners, det.alternative]
+    poses = []
+    for corners in options:
+        rvec, tvec = solve_pose(corners, layout, cam.K)
+        C = camera_centre(rvec, tvec)
+        poses.append((corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0)))
+    if len(poses) > 1:
+        expected = float(predict(int(k)))
+        poses.sort(key=lambda p: abs(float(circular_difference(p[3], expected))))
+    corners, rvec, tvec, phi = poses[0]
+    return FrameGeometry(int(k), corners, rvec, tvec, phi)
+
+
+def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None) -> dict[int, FrameGeometry | str]:
+    """:func:`frame_geometry` of each of ``frames`` of the video at ``path``."""
+    return {int(k): frame_geometry(img, int(k), cam, und, layout, label, predict)
+            for k, img in iter_frames(path, frames, progress=progress, label=label)}
+
+
+def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: ProcessSettings, label: str):
+    """Frames whose border was not found: replace by the nearest usable neighbour not yet chosen."""
+    frames = sel.frames.copy()
+    warnings = list(sel.warnings)
+    chosen = set(int(f) for f in frames)
+    need = []
+    for i, f in enumerate(frames):
+        g = geo.get(int(f))
+        if isinstance(g, str):
+            warnings.append(g + "; using a neighbouring frame")
+            reach = search_window(settings, scan.n_frames) if sel.role[i] == "grid" else 2
+            cands = sorted((k for k in range(int(f) - reach, int(f) + reach + 1)
+                            if 0 <= k < scan.n_frames and k not in chosen
+                            and not isinstance(geo.get(k), str)),
+                           key=lambda k: (abs(k - int(f)), -scan.sharpness[k]))
+            if not cands:
+                raise BtfscanError(f"{g}, and no neighbouring frame within ±{reach} frames shows it either")
+            frames[i] = cands[0]
+            chosen.add(cands[0])
+            need.append(cands[0])
+    return FrameSelection(frames, sel.role, sel.target_azimuth, warnings), need
+
+
+# a slice whose sample region is clipped in this share of its pixels in the median frame is overexposed
+CLIPPED_WARN = 0.02
+
+
+def capture_warnings(scan: FrameScan, geo: dict, label: str) -> list[str]:
+    """Named warnings of a slice that processing can use but measures badly: a border lost in most
+    of the measured frames, a video overexposed throughout (``docs/errors.md``, "Warnings")."""
+    out = []
+    lost = sum(isinstance(g, str) for g in geo.values())
+    if geo and lost > len(geo) / 2:
+        out.append(f"{label}: the border was found in only {len(geo) - lost} of {len(geo)} measured frames; "
+                   "the slice's geometry rests on few frames (keep the whole board in view and in focus)")
+    clipped = float(np.median(scan.saturated)) if len(scan.saturated) else 0.0
+    if clipped > CLIPPED_WARN:
+        out.append(f"{label}: {100 * clipped:.0f} % of the sample's pixels are clipped in the median frame; "
+                   "the video is overexposed throughout and its highlights are lost (lower the exposure)")
+    return out
+
+
+def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings, progress, label):
+    sign = 1.0 if entry.camera_rotation == "ccw" else -1.0
+    rot = RotationModel(rig.gantry.start_camera_azimuth_deg, sign * 360.0 / scan.n_frames)
+    geo: dict[int, Any] = {}
+    sel = None
+    rounds = max(1, settings.rotation_rounds)
+    for _round in range(rounds + 2):
+        if _round < rounds:
+            sel = select_frames(scan, rot, step_deg=settings.step_deg, window=search_window(settings, scan.n_frames),
+                                n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg,
+                                dark=settings.dark, saturated=settings.saturated, label=label)
+        new = [int(f) for f in sel.frames if int(f) not in geo]
+        predict = (lambda k, _rot=rot: float(_rot.azimuth(k)))
+        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict))
+        for _ in range(4):
+            sel, need = _replace_failed(sel, geo, scan, settings, label)
+            if not need:
+                break
+            geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress,
+                                       predict))
+        good = [g for g in geo.values() if not isinstance(g, str)]
+        if len(good) < 3:
+            raise BtfscanError(f"{label}: the border was found in only {len(good)} frames")
+        rot = fit_rotation([g.frame for g in good], [g.phi_v_board for g in good])
+        if rot.frames_per_turn > scan.n_frames * 1.02:
+            raise BtfscanError(f"{label}: the camera turns {360 * scan.n_frames / rot.frames_per_turn:.0f}° "
+                               f"during the video; expected a full turn (360°)")
+        # frames whose azimuth contradicts the fitted rotation (e.g. a misread orientation dot)
+        tol = max(5.0, 3 * abs(rot.deg_per_frame))
+        bad = 0
+        for g in good:
+            if abs(float(circular_difference(g.phi_v_board, rot.azimuth(g.frame)))) > tol:
+                geo[g.frame] = (f"{label} frame {g.frame}: measured azimuth {g.phi_v_board:.1f}° contradicts the "
+                                f"rotation fitted to the other frames ({float(rot.azimuth(g.frame)):.1f}°)")
+                bad += 1
+        if _round >= rounds - 1 and bad == 0:
+            break
+    sel, need = _replace_failed(sel, geo, scan, settings, label)
+    if need:
+        raise BtfscanError(f"{label}: could not measure frames {need} consistently")
+    sel = replace(sel, warnings=[*sel.warnings, *capture_warnings(scan, geo, label)])
+    return sel, rot, geo
+
+
+@dataclass(frozen=True)
+class SliceSelection:
+    """One slice's scan and frame choice: the chosen frames, their poses and the fitted rotation."""
+
+    entry: Any  # the rig's slice entry (btfscan.io.SliceEntry)
+    path: Path  # its video
+    index: int  # canonical slice index (2·pair + kind)
+    scan: FrameScan
+    frames: FrameSelection
+    rotation: RotationModel
+    poses: dict[str, np.ndarray]  # corners (n, 4, 2) undistorted px, rvec (n, 3), tvec (n, 3) per chosen frame
+    key: str  # the selection's cache key (the later stages' keys build on it)
+
+
+def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraModel, und: Undistorter,
+                 layout: BoardLayout, cache: StageCache,
+                 settings: ProcessSettings) -> tuple[SliceSelection, dict[str, float]]:
+    """Scan and frame choice of one slice ``item`` = (rig slice entry, video path).
+
+    Returns the selection and the seconds spent in each of its two parts (``scan``, ``select``).
+    """
+    entry, path = item
+    label = f"slice {entry.name} ({path.name})"
+    t0 = time.perf_counter()
+    skey = stage_key("scan", files={"video": path}, reduce=settings.scan_reduce)
+    hit = cache.load(skey)
+    if hit is None:
+        scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name)
+        cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale})
+    else:
+        a, m = hit
+        scan = FrameScan(VideoInfo(**m["info"]), a["brightness"], a["sharpness"], a["saturated"], m["scale"])
+    t_scan = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    selkey = stage_key("select", settings=settings.subset(SELECT_KEYS), scan=skey, camera=cam.to_dict(),
+                       layout=layout.to_dict(), rig=[rig.gantry.start_camera_azimuth_deg, entry.camera_rotation])
+    hit = cache.load(selkey)
+    if hit is None:
+        sel, rot, geo = _select_slice(rig, entry, path, scan, cam, und, layout, settings, progress, label)
+        gs = [geo[int(f)] for f in sel.frames]
+        if any(isinstance(g, str) for g in gs):  # measured in round 1 only: measure now
+            raise BtfscanError(next(g for g in gs if isinstance(g, str)))
+        poses = {"corners": np.stack([g.corners for g in gs]), "rvec": np.stack([g.rvec for g in gs]),
+                 "tvec": np.stack([g.tvec for g in gs])}
+        cache.save(selkey, poses, {"selection": sel.to_dict(), "rotation": rot.to_dict()})
+    else:
+        poses, m = hit
+        sel = FrameSelection.from_dict(m["selection"])
+        rot = RotationModel(**m["rotation"])
+    result = SliceSelection(entry=entry, path=path, index=rig.canonical_index(entry), scan=scan, frames=sel,
+                            rotation=rot, poses=poses, key=selkey)
+    return result, {"scan": t_scan, "select": time.perf_counter() - t0}

@@ -1,0 +1,301 @@
+"""Projected Levenberg–Marquardt of the ``model`` fit on the variable-projection residual.
+
+The robust (soft-L1, IRLS) cost with saturated samples as lower bounds, the
+analytic Jacobian of the lobe of :mod:`btfscan.reconstruct._reflectance`, Kaufman's
+projection of it off the span of the active basis functions, and the LM loop
+over the 7 nonlinear parameters. All numba, called once per texel by
+:mod:`btfscan.reconstruct._fit`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from btfscan.reconstruct._nnls import _solve_linear, _solve_sym
+from btfscan.reconstruct._numba_cache import flush_if_changed
+from btfscan.reconstruct._reflectance import _basis, _frame
+
+
+@nb.njit(cache=True, fastmath=True)
+def _model_and_cost(B, c, y, sat, delta, m):
+    """Model m = cᵀB and robust (soft-L1) cost; saturated samples are lower bounds."""
+    S = y.shape[0]
+    cost = 0.0
+    d2 = delta * delta
+    for s in range(S):
+        ms = c[0] * B[0, s] + c[1] * B[1, s] + c[2] * B[2, s]
+        m[s] = ms
+        rs = y[s] - ms
+        if sat[s] and rs < 0.0:
+            rs = 0.0
+        cost += 2.0 * d2 * (math.sqrt(1.0 + rs * rs / d2) - 1.0)
+    return cost
+
+
+@nb.njit(cache=True, fastmath=True)
+def _weights(y, m, sat, delta, w):
+    """IRLS weights of the soft-L1 loss; 0 for saturated samples the model already exceeds."""
+    d2 = delta * delta
+    for s in range(y.shape[0]):
+        rs = y[s] - m[s]
+        if sat[s] and rs <= 0.0:
+            w[s] = 0.0
+        else:
+            w[s] = 1.0 / math.sqrt(1.0 + rs * rs / d2)
+
+
+@nb.njit(cache=True, fastmath=True)
+def _clip(th, lo, hi):
+    for j in range(th.shape[0]):
+        if th[j] < lo[j]:
+            th[j] = lo[j]
+        elif th[j] > hi[j]:
+            th[j] = hi[j]
+
+
+@nb.njit(cache=True, fastmath=True)
+def _basis_jac(th, geo, c, B, J):
+    """Columns 2–6 of J (S, 7): derivative of the model cᵀB w.r.t. ψ, ln αx, ln αy, F0, ln w."""
+    nx, ny, nz, ux, uy, uz, wx, wy, wz = _frame(th)
+    ax = math.exp(th[3])
+    ay = math.exp(th[4])
+    ax2 = ax * ax
+    ay2 = ay * ay
+    iax2 = 1.0 / ax2
+    iay2 = 1.0 / ay2
+    f0 = th[5]
+    kf = 1.0 / f0 - 1.0
+    wr = math.exp(th[6])
+    iw = 1.0 / wr
+    c1 = c[1]
+    c2 = c[2]
+    for s in range(geo.shape[1]):
+        J[s, 2] = 0.0
+        J[s, 3] = 0.0
+        J[s, 4] = 0.0
+        J[s, 5] = 0.0
+        J[s, 6] = 0.0
+        lx = geo[0, s]
+        ly = geo[1, s]
+        lz = geo[2, s]
+        ln = lx * nx + ly * ny + lz * nz
+        if ln <= 0.0:
+            continue
+        z = (1.0 - geo[9, s]) * iw
+        J[s, 6] = c2 * B[2, s] * 2.0 * z / (1.0 + z)
+        b1 = B[1, s]
+        if b1 == 0.0:
+            continue
+        vx = geo[3, s]
+        vy = geo[4, s]
+        vz = geo[5, s]
+        hx = geo[6, s]
+        hy = geo[7, s]
+        hz = geo[8, s]
+        vn = vx * nx + vy * ny + vz * nz
+        hn = hx * nx + hy * ny + hz * nz
+        hu = hx * ux + hy * uy + hz * uz
+        hw = hx * wx + hy * wy + hz * wz
+        q = hu * hu * iax2 + hw * hw * iay2 + hn * hn
+        lu = lx * ux + ly * uy + lz * uz
+        lw = lx * wx + ly * wy + lz * wz
+        vu = vx * ux + vy * uy + vz * uz
+        vw = vx * wx + vy * wy + vz * wz
+        il2 = 1.0 / (ln * ln)
+        iv2 = 1.0 / (vn * vn)
+        Sl = math.sqrt(1.0 + (lu * lu * ax2 + lw * lw * ay2) * il2)
+        Sv = math.sqrt(1.0 + (vu * vu * ax2 + vw * vw * ay2) * iv2)
+        iSS = 1.0 / (Sl + Sv)
+        iq = 1.0 / q
+        cb = c1 * b1
+        # ψ
+        dq = 2.0 * hu * hw * (iax2 - iay2)
+        d2 = 2.0 * (ax2 - ay2)
+        dS = 0.5 * (lu * lw * d2 * il2 / Sl + vu * vw * d2 * iv2 / Sv)
+        J[s, 2] = cb * (-2.0 * dq * iq - dS * iSS)
+        # ln αx
+        dq = -2.0 * hu * hu * iax2
+        dS = 0.5 * (2.0 * lu * lu * ax2 * il2 / Sl + 2.0 * vu * vu * ax2 * iv2 / Sv)
+        J[s, 3] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS)
+        # ln αy
+        dq = -2.0 * hw * hw * iay2
+        dS = 0.5 * (2.0 * lw * lw * ay2 * il2 / Sl + 2.0 * vw * vw * ay2 * iv2 / Sv)
+        J[s, 4] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS)
+        # F0: b1 ∝ (1 + kf F5), dkf/dF0 = −1/F0²
+        f5 = geo[10, s]
+        J[s, 5] = cb * (-f5 / (f0 * f0)) / (1.0 + kf * f5)
+
+
+@nb.njit(cache=True, fastmath=True)
+def _kaufman(B, c, w, J):
+    """Project J's columns off the span of the free basis functions (weighted), in place."""
+    S = B.shape[1]
+    P = J.shape[1]
+    f0 = 1.0 if c[0] > 0.0 else 0.0
+    f1 = 1.0 if c[1] > 0.0 else 0.0
+    f2 = 1.0 if c[2] > 0.0 else 0.0
+    if f0 + f1 + f2 == 0.0:
+        return
+    g00 = 0.0
+    g01 = 0.0
+    g02 = 0.0
+    g11 = 0.0
+    g12 = 0.0
+    g22 = 0.0
+    R = np.zeros((3, P))
+    for s in range(S):
+        ws = w[s]
+        b0 = ws * B[0, s] * f0
+        b1 = ws * B[1, s] * f1
+        b2 = ws * B[2, s] * f2
+        g00 += b0 * B[0, s]
+        g01 += b0 * B[1, s]
+        g02 += b0 * B[2, s]
+        g11 += b1 * B[1, s]
+        g12 += b1 * B[2, s]
+        g22 += b2 * B[2, s]
+        for j in range(P):
+            x = J[s, j]
+            R[0, j] += b0 * x
+            R[1, j] += b1 * x
+            R[2, j] += b2 * x
+    # inactive rows/cols -> identity (their R rows are 0, so their coefficients are 0)
+    g01 *= f0 * f1
+    g02 *= f0 * f2
+    g12 *= f1 * f2
+    tr = g00 + g11 + g22
+    eps = 1e-12 * tr + 1e-300
+    g00 = g00 * f0 + (1.0 - f0) + eps
+    g11 = g11 * f1 + (1.0 - f1) + eps
+    g22 = g22 * f2 + (1.0 - f2) + eps
+    A00 = g11 * g22 - g12 * g12
+    A01 = g02 * g12 - g01 * g22
+    A02 = g01 * g12 - g02 * g11
+    A11 = g00 * g22 - g02 * g02
+    A12 = g01 * g02 - g00 * g12
+    A22 = g00 * g11 - g01 * g01
+    det = g00 * A00 + g01 * A01 + g02 * A02
+    if not (det > 0.0):
+        return
+    idet = 1.0 / det
+    Z = np.empty((3, P))
+    for j in range(P):
+        r0 = R[0, j]
+        r1 = R[1, j]
+        r2 = R[2, j]
+        Z[0, j] = (A00 * r0 + A01 * r1 + A02 * r2) * idet * f0
+        Z[1, j] = (A01 * r0 + A11 * r1 + A12 * r2) * idet * f1
+        Z[2, j] = (A02 * r0 + A12 * r1 + A22 * r2) * idet * f2
+    for s in range(S):
+        b0 = B[0, s]
+        b1 = B[1, s]
+        b2 = B[2, s]
+        for j in range(P):
+            J[s, j] -= b0 * Z[0, j] + b1 * Z[1, j] + b2 * Z[2, j]
+
+
+@nb.njit(cache=True, fastmath=True)
+def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
+    """Projected Levenberg–Marquardt on the variable-projection residual, from ``th`` (in place).
+
+    Kaufman's Jacobian: the model derivative at fixed linear coefficients c (analytic
+    for ψ, αx, αy, F0, w; forward differences for the two slopes), projected off the
+    span of the active basis functions. IRLS weights ``w`` (soft-L1) are updated every
+    iteration. On return B, c, w belong to ``th``; returns (robust cost, iterations).
+    """
+    S = geo.shape[1]
+    P = 7
+    J = np.empty((S, P))
+    A = np.empty((P, P))
+    Ad = np.empty((P, P))
+    g = np.empty(P)
+    step = np.empty(P)
+    trial = np.empty(P)
+    m = np.empty(S)
+    mt = np.empty(S)
+    ct = np.empty(3)
+    Bt = np.empty((3, S))
+    G = np.empty((3, 3))
+    rr = np.empty(3)
+    lam = 1e-2
+    n_it = 0
+    _basis(th, geo, B)
+    _solve_linear(B, y, w, c, G, rr)
+    cost = _model_and_cost(B, c, y, sat, delta, m)
+    for it in range(max_iter):
+        n_it += 1
+        _weights(y, m, sat, delta, w)
+        _solve_linear(B, y, w, c, G, rr)
+        cost = _model_and_cost(B, c, y, sat, delta, m)
+        if cost <= 1e-30 or c[1] <= 0.0 and c[2] <= 0.0:
+            break  # exact, or no nonlinear term left to adjust
+        _basis_jac(th, geo, c, B, J)
+        for j in range(2):
+            for i in range(P):
+                trial[i] = th[i]
+            trial[j] = th[j] + 1e-6
+            _basis(trial, geo, Bt)
+            for s in range(S):
+                J[s, j] = ((c[0] * Bt[0, s] + c[1] * Bt[1, s] + c[2] * Bt[2, s]) - m[s]) * 1e6
+        _kaufman(B, c, w, J)
+        for i in range(P):
+            g[i] = 0.0
+            for k in range(P):
+                A[i, k] = 0.0
+        for s in range(S):
+            ws = w[s]
+            if ws == 0.0:
+                continue
+            rs = ws * (y[s] - m[s])
+            for i in range(P):
+                wj = ws * J[s, i]
+                g[i] += J[s, i] * rs
+                for k in range(i + 1):
+                    A[i, k] += wj * J[s, k]
+        for i in range(P):
+            for k in range(i):
+                A[k, i] = A[i, k]
+        accepted = False
+        tcost = cost
+        for tries in range(8):
+            for i in range(P):
+                for k in range(P):
+                    Ad[i, k] = A[i, k]
+                Ad[i, i] = A[i, i] * (1.0 + lam) + 1e-12 * (1.0 + A[i, i])
+            if not _solve_sym(Ad, g, step):
+                lam *= 10.0
+                continue
+            for i in range(P):
+                trial[i] = th[i] + step[i]
+            _clip(trial, lo, hi)
+            _basis(trial, geo, Bt)
+            _solve_linear(Bt, y, w, ct, G, rr)
+            tcost = _model_and_cost(Bt, ct, y, sat, delta, mt)
+            if tcost < cost and tcost == tcost:
+                accepted = True
+                break
+            lam *= 5.0
+        if not accepted:
+            break
+        rel = (cost - tcost) / max(cost, 1e-300)
+        for i in range(P):
+            th[i] = trial[i]
+        for s in range(S):
+            m[s] = mt[s]
+            B[0, s] = Bt[0, s]
+            B[1, s] = Bt[1, s]
+            B[2, s] = Bt[2, s]
+        c[0] = ct[0]
+        c[1] = ct[1]
+        c[2] = ct[2]
+        cost = tcost
+        lam = max(lam * 0.3, 1e-7)
+        if rel < tol:
+            break
+    return cost, n_it
+
+
+flush_if_changed(__name__, ("btfscan.reconstruct._nnls", "btfscan.reconstruct._reflectance"))

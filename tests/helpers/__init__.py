@@ -1,0 +1,1 @@
+"""Test-only helpers (not shipped): a small renderer of synthetic captures."""

@@ -1,0 +1,453 @@
+"""The error catalogue (docs/errors.md): every bad input listed there, run through the command line,
+exits 1 (bad data) or 2 (usage) with one message that names the file, frame or field at fault."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests import fuzz
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "errors.md"
+
+
+@pytest.fixture(scope="module")
+def T(tmp_path_factory) -> fuzz.Templates:
+    return fuzz.Templates(tmp_path_factory.mktemp("errors"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """``setup(templates, tmp) -> (argv, the text the message must name)`` and the expected exit status."""
+
+    code: str  # the catalogue's entry (a heading of docs/errors.md)
+    setup: Callable[[fuzz.Templates, Path], tuple[list[str], str]]
+    status: int = 1
+    match: str = ""  # a regex the message must also match
+
+
+def _store(T, tmp) -> Path:
+    return shutil.copytree(T.store(), tmp / "s.zarr")
+
+
+def _attrs(p: Path, **edit) -> None:
+    meta = json.loads((p / "zarr.json").read_text())
+    meta["attributes"].update(edit)
+    (p / "zarr.json").write_text(json.dumps(meta))
+
+
+def _capture(T, tmp) -> Path:
+    return shutil.copytree(T.capture(), tmp / "cap")
+
+
+def _process(cap: Path, tmp: Path) -> list[str]:
+    return ["process", str(cap), "--out", str(tmp / "o.zarr")]
+
+
+def _rig_edit(cap: Path, old: str, new: str) -> None:
+    p = cap / "rig.toml"
+    text = p.read_text()
+    assert old in text
+    p.write_text(text.replace(old, new, 1))
+
+
+def _ubo(T, tmp, blob: bytes) -> list[str]:
+    (tmp / "x.btf").write_bytes(blob)
+    return ["import", str(tmp / "x.btf"), "--out", str(tmp / "o.zarr")]
+
+
+def _case_store_missing(T, tmp):
+    return ["reconstruct", str(tmp / "none.zarr"), "--out", str(tmp / "b.zarr")], "none.zarr"
+
+
+def _case_store_partial(T, tmp):
+    p = _store(T, tmp)
+    p.rename(tmp / "s.zarr.partial")
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "s.zarr.partial"
+
+
+def _case_store_not_folder(T, tmp):
+    (tmp / "s.zarr").write_text("hello")
+    return ["reconstruct", str(tmp / "s.zarr"), "--out", str(tmp / "b.zarr")], "s.zarr"
+
+
+def _case_store_not_zarr(T, tmp):
+    (tmp / "s.zarr").mkdir()
+    (tmp / "s.zarr" / "notes.txt").write_text("x")
+    return ["reconstruct", str(tmp / "s.zarr"), "--out", str(tmp / "b.zarr")], "s.zarr"
+
+
+def _case_store_foreign(T, tmp):
+    p = _store(T, tmp)
+    _attrs(p, format="something-else")
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "s.zarr"
+
+
+def _case_store_incomplete(T, tmp):
+    p = _store(T, tmp)
+    _attrs(p, complete=False)
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "s.zarr"
+
+
+def _case_store_kind(T, tmp):
+    p = _store(T, tmp)
+    _attrs(p, kind="btf")
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "s.zarr"
+
+
+def _case_store_missing_array(T, tmp):
+    p = _store(T, tmp)
+    shutil.rmtree(p / "directions")
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'directions'"
+
+
+def _case_store_directions_shape(T, tmp):
+    import zarr
+
+    p = _store(T, tmp)
+    shutil.rmtree(p / "directions")
+    zarr.open_group(str(p), mode="a").create_array("directions", data=np.zeros((16, 3)))
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'directions'"
+
+
+def _case_store_nan_directions(T, tmp):
+    import zarr
+
+    p = _store(T, tmp)
+    g = zarr.open_group(str(p), mode="a")
+    d = g["directions"][...]
+    d[5, 2] = np.nan
+    g["directions"][...] = d
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'directions' row 5"
+
+
+def _case_store_lost_chunk(T, tmp):
+    p = _store(T, tmp)
+    next(f for f in sorted((p / "images").rglob("*")) if f.is_file() and f.name != "zarr.json").unlink()
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'images'"
+
+
+def _case_store_images_dtype(T, tmp):
+    import zarr
+
+    p = _store(T, tmp)
+    shutil.rmtree(p / "images")
+    zarr.open_group(str(p), mode="a").create_array("images", data=np.zeros((16, 4, 5, 3), np.uint8))
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'images'"
+
+
+def _case_store_slices_attr(T, tmp):
+    p = _store(T, tmp)
+    _attrs(p, slices=[{"kind": "axial"}] * 8)
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'slices'"
+
+
+def _case_out_suffix(T, tmp):
+    return ["reconstruct", str(fuzz.tiny_slices(tmp / "t.zarr", size=2, step_deg=90)), "--out",
+            str(tmp / "b.store")], "b.store"
+
+
+def _case_out_exists(T, tmp):
+    (tmp / "b.zarr").mkdir()
+    (tmp / "b.zarr" / "mine.txt").write_text("keep")
+    return ["reconstruct", str(fuzz.tiny_slices(tmp / "t.zarr", size=2, step_deg=90)), "--out",
+            str(tmp / "b.zarr")], "b.zarr"
+
+
+def _case_out_foreign_force(T, tmp):
+    argv, name = _case_out_exists(T, tmp)
+    return argv + ["--force"], name
+
+
+def _case_method_unknown(T, tmp):
+    return ["reconstruct", str(_store(T, tmp)), "--out", str(tmp / "b.zarr"), "--method", "magic"], "magic"
+
+
+def _case_utia_missing(T, tmp):
+    return ["import", str(tmp / "nothing"), "--out", str(tmp / "o.zarr")], "nothing"
+
+
+def _case_utia_empty(T, tmp):
+    (tmp / "u").mkdir()
+    return ["import", str(tmp / "u"), "--out", str(tmp / "o.zarr")], "u"
+
+
+def _case_utia_corrupt_png(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    f = sorted(src.rglob("*.png"))[1]
+    f.write_bytes(b"\x89PNG broken")
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], f.name
+
+
+def _case_utia_mixed(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    f = sorted(src.rglob("*.png"))[0]
+    f.rename(f.with_name("tl075_pl000_tv000_pv000.exr"))
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], "u"
+
+
+def _case_utia_folder_mismatch(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    f = sorted(src.rglob("*.png"))[0]
+    f.rename(f.with_name("tl000_pl000_tv075_pv000.png"))
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], "tl000_pl000_tv075_pv000.png"
+
+
+def _case_utia_size(T, tmp):
+    import cv2
+
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    f = sorted(src.rglob("*.png"))[2]
+    cv2.imwrite(str(f), np.zeros((7, 7, 3), np.uint8))
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], f.name
+
+
+def _case_utia_sidecar(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    side = next(src.glob("*.json"))
+    side.write_text("{not json")
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], side.name
+
+
+def _case_ubo_signature(T, tmp):
+    return _ubo(T, tmp, b"NOTABTF" + bytes(100)), "x.btf"
+
+
+def _case_ubo_truncated(T, tmp):
+    b = T.ubo()["FMF1"]
+    return _ubo(T, tmp, b[: len(b) // 2]), "x.btf"
+
+
+def _case_ubo_trailing(T, tmp):
+    return _ubo(T, tmp, T.ubo()["FMF1"] + b"\x00" * 9), "x.btf"
+
+
+def _case_capture_missing(T, tmp):
+    return _process(tmp / "nocap", tmp), "nocap"
+
+
+def _case_rig_missing(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "rig.toml").unlink()
+    return _process(cap, tmp), "rig.toml"
+
+
+def _case_rig_toml(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "rig.toml").write_text("[camera\nfps = 3")
+    return _process(cap, tmp), "rig.toml"
+
+
+def _case_rig_field(T, tmp):
+    cap = _capture(T, tmp)
+    _rig_edit(cap, 'codec = "mjpeg"', 'codec = "h264"')
+    return _process(cap, tmp), "camera.codec"
+
+
+def _case_rig_range(T, tmp):
+    cap = _capture(T, tmp)
+    _rig_edit(cap, "fps = 10.0", "fps = -5.0")
+    return _process(cap, tmp), "camera.fps"
+
+
+def _case_rig_slice_elevation(T, tmp):
+    cap = _capture(T, tmp)
+    _rig_edit(cap, "light_elevation_deg = 30.0", "light_elevation_deg = 40.0")
+    return _process(cap, tmp), "slices[0].light_elevation_deg"
+
+
+def _case_rig_slices_missing(T, tmp):
+    cap = _capture(T, tmp)
+    text = (cap / "rig.toml").read_text()
+    head, *blocks = text.split("[[slices]]")
+    (cap / "rig.toml").write_text(head + "[[slices]]" + "[[slices]]".join(blocks[:7]))
+    (cap / "videos" / "axial_30_65.avi").unlink()
+    return _process(cap, tmp), "[[slices]]"
+
+
+def _case_video_missing(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "videos" / "axial_65_30.avi").unlink()
+    return _process(cap, tmp), "slices[1].video"
+
+
+def _case_video_extra(T, tmp):
+    cap = _capture(T, tmp)
+    shutil.copy(cap / "videos" / "axial_65_30.avi", cap / "videos" / "spare.avi")
+    return _process(cap, tmp), "spare.avi"
+
+
+def _case_video_garbage(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "videos" / "diagonal_65_30.avi").write_bytes(b"RIFF" + bytes(200))
+    return _process(cap, tmp), "diagonal_65_30.avi"
+
+
+def _case_video_resolution(T, tmp):
+    cap = _capture(T, tmp)
+    _rig_edit(cap, "resolution = [\n    64,\n    48,\n]", "resolution = [\n    640,\n    480,\n]")
+    return _process(cap, tmp), "axial_30_30.avi"
+
+
+def _case_video_fps(T, tmp):
+    cap = _capture(T, tmp)
+    fuzz._tiny_video(cap / "videos" / "diagonal_30_65.avi", fps=12)
+    return _process(cap, tmp), "diagonal_30_65.avi"
+
+
+def _case_chart_wrong(T, tmp):
+    cap = _capture(T, tmp)
+    shutil.copy(cap / "rig.toml", cap / "targets" / "chart.toml")
+    return _process(cap, tmp), "chart.toml"
+
+
+def _case_chart_patches(T, tmp):
+    cap = _capture(T, tmp)
+    p = cap / "targets" / "chart.toml"
+    p.write_text(p.read_text().replace("rows = 4", "rows = 5", 1))
+    return _process(cap, tmp), "patches"
+
+
+def _case_black_size(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "targets" / "black.brdf").write_bytes(bytes(1000))
+    return _process(cap, tmp), "black.brdf"
+
+
+def _case_black_nan(T, tmp):
+    cap = _capture(T, tmp)
+    b = bytearray(T.brdf())
+    b[800:808] = np.float64(np.nan).tobytes()
+    (cap / "targets" / "black.brdf").write_bytes(bytes(b))
+    return _process(cap, tmp), "black.brdf"
+
+
+def _case_calibration_empty(T, tmp):
+    cap = _capture(T, tmp)
+    (cap / "calibration" / "000.png").unlink()
+    return _process(cap, tmp), "calibration.path"
+
+
+def _case_export_components(T, tmp):
+    return ["export", str(tmp / "b.zarr"), "--format", "ubo2014", "--components", "0", "--out",
+            str(tmp / "x.btf")], "--components"
+
+
+def _case_evaluate_mismatch(T, tmp, ):
+    from btfscan.geometry import btf_directions
+    from btfscan.io import write_imageset
+
+    d = btf_directions()[:4]
+    a = write_imageset(tmp / "a.zarr", np.ones((4, 4, 4, 3), np.float32), d, kind="btf", sampling="custom")
+    b = write_imageset(tmp / "b.zarr", np.ones((4, 5, 4, 3), np.float32), d, kind="btf", sampling="custom")
+    return ["evaluate", str(a), str(b)], "b.zarr"
+
+
+def _case_material_unknown(T, tmp):
+    return ["reference", "velvet99", "--size", "4", "--out", str(tmp / "r.zarr")], "velvet99"
+
+
+CASES = [
+    Case("store-missing", _case_store_missing),
+    Case("store-partial", _case_store_partial, match="interrupted|\\.partial|no such"),
+    Case("store-not-a-folder", _case_store_not_folder),
+    Case("store-not-zarr", _case_store_not_zarr),
+    Case("store-foreign", _case_store_foreign, match="format"),
+    Case("store-incomplete", _case_store_incomplete, match="incomplete"),
+    Case("store-wrong-kind", _case_store_kind, match="slices"),
+    Case("store-missing-array", _case_store_missing_array),
+    Case("store-directions-shape", _case_store_directions_shape),
+    Case("store-directions-nan", _case_store_nan_directions),
+    Case("store-lost-chunks", _case_store_lost_chunk, match="chunk"),
+    Case("store-images-dtype", _case_store_images_dtype, match="float"),
+    Case("store-slices-attribute", _case_store_slices_attr),
+    Case("output-name", _case_out_suffix, match="\\.zarr"),
+    Case("output-exists", _case_out_exists, match="force|exists"),
+    Case("output-foreign", _case_out_foreign_force),
+    Case("method-unknown", _case_method_unknown, status=2),
+    Case("utia-folder-missing", _case_utia_missing),
+    Case("utia-folder-empty", _case_utia_empty),
+    Case("utia-png-corrupt", _case_utia_corrupt_png),
+    Case("utia-mixed-formats", _case_utia_mixed, match="png.*exr"),
+    Case("utia-folder-mismatch", _case_utia_folder_mismatch),
+    Case("utia-image-size", _case_utia_size),
+    Case("utia-sidecar", _case_utia_sidecar, match="JSON"),
+    Case("ubo2014-signature", _case_ubo_signature, match="signature"),
+    Case("ubo2014-truncated", _case_ubo_truncated),
+    Case("ubo2014-inconsistent", _case_ubo_trailing),
+    Case("capture-missing", _case_capture_missing),
+    Case("rig-missing", _case_rig_missing),
+    Case("rig-not-toml", _case_rig_toml, match="TOML"),
+    Case("rig-field-choice", _case_rig_field, match="h264"),
+    Case("rig-field-range", _case_rig_range),
+    Case("rig-slice-elevation", _case_rig_slice_elevation),
+    Case("rig-slices-incomplete", _case_rig_slices_missing, match="missing"),
+    Case("video-missing", _case_video_missing),
+    Case("video-not-listed", _case_video_extra),
+    Case("video-unreadable", _case_video_garbage),
+    Case("video-resolution", _case_video_resolution, match="64×48.*640×480"),
+    Case("video-frame-rate", _case_video_fps, match="fps"),
+    Case("chart-wrong-file", _case_chart_wrong, match="format"),
+    Case("chart-patches", _case_chart_patches),
+    Case("black-brdf-size", _case_black_size, match="bytes"),
+    Case("black-brdf-values", _case_black_nan, match="NaN"),
+    Case("calibration-empty", _case_calibration_empty),
+    Case("export-components", _case_export_components, status=2),
+    Case("evaluate-mismatch", _case_evaluate_mismatch),
+    Case("material-unknown", _case_material_unknown, match="known materials"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.code for c in CASES])
+def test_error_names_the_culprit(case, T, tmp_path, run_cli, capsys):
+    argv, culprit = case.setup(T, tmp_path)
+    code = run_cli(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == case.status, err
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert len(lines) == 1 and "Traceback" not in err, err  # one line, no traceback
+    assert culprit in lines[0], lines[0]
+    if os.environ.get("BTFSCAN_ERRORS_DUMP"):  # the messages, for writing docs/errors.md
+        with open(os.environ["BTFSCAN_ERRORS_DUMP"], "a") as fh:
+            fh.write(f"{case.code}\t{code}\t{lines[0].replace(str(tmp_path) + '/', '')}\n")
+    if case.match:
+        assert re.search(case.match, lines[0]), lines[0]
+
+
+def test_catalogue_lists_every_case():
+    text = DOC.read_text(encoding="utf-8")
+    headings = set(re.findall(r"^### `([a-z0-9-]+)`", text, flags=re.M))
+    assert {c.code for c in CASES} <= headings
+    assert len(CASES) >= 25 and len({c.code for c in CASES}) == len(CASES)
+
+
+def _scan(saturated) -> object:
+    from btfscan.process import FrameScan, VideoInfo
+
+    n = len(saturated)
+    return FrameScan(VideoInfo("v.avi", 64, 48, 10.0, n, "mjpeg"), np.full(n, 120.0), np.ones(n),
+                     np.asarray(saturated, np.float64))
+
+
+def test_capture_warnings_name_the_slice():
+    """A border lost in most measured frames, a video clipped throughout: named warnings; a good slice: none."""
+    from btfscan.process import CLIPPED_WARN, capture_warnings
+
+    good = {k: object() for k in range(10)}
+    assert capture_warnings(_scan(np.zeros(40)), good, "axial_30_30") == []
+    lost = {**good, **{k: f"axial_30_30 frame {k}: border not found" for k in range(10, 25)}}
+    (w,) = capture_warnings(_scan(np.zeros(40)), lost, "axial_30_30")
+    assert w.startswith("axial_30_30: the border was found in only 10 of 25 measured frames")
+    (w,) = capture_warnings(_scan(np.full(40, 0.6)), good, "diagonal_65_65")
+    assert w.startswith("diagonal_65_65: 60 % of the sample's pixels are clipped")
+    sat = np.zeros(40)
+    sat[:19] = 0.9  # highlights in fewer than half the frames: not overexposed throughout
+    assert capture_warnings(_scan(sat), good, "x") == [] and CLIPPED_WARN < 0.9
