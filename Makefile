@@ -31,7 +31,7 @@ demo: $(STAMP)
 	$(VENV)/bin/btfscan demo --out demo-output --force
 
 test: $(STAMP) $(UBO_STAMP)
-	$(PY) -m pytest -n 2 tests src/btfscan
+	$(PY) -m pytest -n 2 --dist loadgroup tests src/btfscan
 
 # every reader fuzzed (10^5 cases in all) and SIGKILL of the writing commands (tests/fuzz.py); prints the counts
 fuzz: $(STAMP)

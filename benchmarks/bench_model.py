@@ -6,10 +6,12 @@
   6561-image float16 BTF), each in a fresh subprocess that polls its peak RSS.
   The input is realistic: the sparse samples of ``fabric38`` on a 30×30 grid,
   tiled to 300×300, with 1 % multiplicative noise so no two texels are equal.
-* quality: linear PSNR (mean over the 6561 outputs of per-image PSNR, peak 1) of
+* quality: linear PSNR (mean over the 6561 outputs of per-image PSNR, peak 1, and the
+  global PSNR of the total MSE over all outputs and texels) of
   isotropic / additive / model against the exact reference for the seven
   textured reference materials on a 12×12 crop, the default α (targets:
-  model ≥ additive + 3 dB on average, never worse than additive by > 0.5 dB).
+  model ≥ additive + 3 dB on average, never worse than additive by > 0.5 dB), and the
+  same per family of the analytic population (200 texels per family).
 """
 
 from __future__ import annotations
@@ -94,9 +96,15 @@ def _quality() -> dict:
     t0 = time.perf_counter()
     res = compare_materials(size=12, methods=methods)
     table = {m: {k: round(v["psnr_linear_db"], 3) for k, v in rows.items()} for m, rows in res.items()}
+    glob = {m: {k: round(v["psnr_linear_global_db"], 3) for k, v in rows.items()} for m, rows in res.items()}
     gain = np.array([table[m]["model"] - table[m]["additive"] for m in table])
+    gain_g = np.array([glob[m]["model"] - glob[m]["additive"] for m in glob])
     return {
         "psnr_linear_db": table,
+        "psnr_linear_global_db": glob,
+        "mean_psnr_linear_global_db": {k: round(float(np.mean([glob[m][k] for m in glob])), 3) for k, _, _ in methods},
+        "model_gain_over_additive_global_db": {"mean": round(float(gain_g.mean()), 3),
+                                               "worst": round(float(gain_g.min()), 3)},
         "groups": {m: {k: {g: round(v[g], 2) for g in v if g.startswith("psnr_linear_") and g != "psnr_linear_db"}
                        for k, v in rows.items()} for m, rows in res.items()},
         "mean_psnr_linear_db": {k: round(float(np.mean([table[m][k] for m in table])), 3) for k, _, _ in methods},
@@ -104,6 +112,22 @@ def _quality() -> dict:
         "targets_met": bool(gain.mean() >= 3.0 and gain.min() >= -0.5),
         "seconds": round(time.perf_counter() - t0, 1),
     }
+
+
+def _population_quality(count_per_kind: int = 200) -> dict:
+    """Per family of the analytic population and over all of it: global linear PSNR (of the total MSE)
+    and the mean over images, additive and model (targets: model ≥ additive + 3 dB global over all,
+    no family worse than additive by > 0.5 dB global)."""
+    from btfscan.studies import compare_population
+
+    t0 = time.perf_counter()
+    res = compare_population(count_per_kind=count_per_kind)
+    table = {f: {lab: {"global": round(v["psnr_linear_global_db"], 3), "mean": round(v["psnr_linear_db"], 3)}
+                 for lab, v in rows.items()} for f, rows in res.items()}
+    gain = {f: round(t["model"]["global"] - t["additive"]["global"], 3) for f, t in table.items()}
+    fam = [g for f, g in gain.items() if f != "all"]
+    return {"count_per_kind": count_per_kind, "psnr_linear_db": table, "model_gain_over_additive_global_db": gain,
+            "targets_met": bool(gain["all"] >= 3.0 and min(fam) >= -0.5), "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def run(out_dir: pathlib.Path) -> dict:
@@ -126,6 +150,7 @@ def run(out_dir: pathlib.Path) -> dict:
     shutil.rmtree(dst, ignore_errors=True)
     shutil.rmtree(src, ignore_errors=True)
     result["quality_12px_default_alpha"] = _quality()
+    result["quality_population"] = _population_quality()
     (out_dir / "bench_model.json").write_text(json.dumps(result, indent=2))
     return result
 

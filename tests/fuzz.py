@@ -139,7 +139,7 @@ def write_toml_or_bytes(data: st.DataObject, path: Path, tree: dict, text: bytes
 # templates (built once per run, in a temporary folder)
 
 
-def _tiny_video(path: Path, *, n: int = 6, w: int = 64, h: int = 48, fps: int = 10) -> Path:
+def tiny_video(path: Path, *, n: int = 6, w: int = 64, h: int = 48, fps: int = 10) -> Path:
     import av
 
     with av.open(str(path), "w", format="avi") as out:
@@ -197,7 +197,7 @@ class Templates:
         return self.get("chart", build)
 
     def video(self) -> bytes:
-        return self.get("video", lambda d: _tiny_video(d / "v.avi").read_bytes())
+        return self.get("video", lambda d: tiny_video(d / "v.avi").read_bytes())
 
     def store(self) -> Path:
         def build(d):
@@ -477,7 +477,7 @@ def _target_utia_folder(T: Templates, data: st.DataObject, work: Path) -> None:
 
 
 def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
-    from btfscan.process import calibration_frames as _calibration_frames, load_inputs
+    from btfscan.process import calibration_frames, load_inputs
 
     cap = work / "cap"
     shutil.copytree(T.capture(), cap)
@@ -486,8 +486,8 @@ def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
         f = cap / data.draw(st.sampled_from(files), label="file")
         op = data.draw(st.sampled_from(["corrupt", "delete", "folder", "empty", "swap-chart", "rig-field"]),
                        label="op")
-        if not f.is_file():
-            continue
+        if not f.is_file() or (op in ("swap-chart", "rig-field") and not (cap / "rig.toml").is_file()):
+            continue  # an earlier edit removed what this one edits
         if op == "corrupt":
             f.write_bytes(mutate_bytes(data, f.read_bytes()))
         elif op == "delete":
@@ -505,7 +505,7 @@ def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
             tree["camera"] = dict(tree["camera"], resolution=[64, 48], fps=10.0)
             write_toml_or_bytes(data, cap / "rig.toml", tree, tomli_w.dumps(tree).encode())
     inputs = load_inputs(cap)
-    list(_calibration_frames(inputs.capture))
+    list(calibration_frames(inputs.capture))
 
 
 TARGETS: dict[str, Callable[[Templates, st.DataObject, Path], None]] = {
@@ -604,7 +604,7 @@ def _btfscan(*args: str) -> list[str]:
     return [sys.executable, "-m", "btfscan", *args, "--quiet"]
 
 
-def _compare(a: Path, b: Path) -> bool:
+def same_output(a: Path, b: Path) -> bool:
     """True when two outputs hold the same data (image sets: arrays; folders/files: bytes)."""
     if a.suffix == ".zarr":
         from btfscan.io import open_imageset
@@ -666,13 +666,17 @@ def kill_setups(root: Path) -> dict[str, tuple[list[str], Path, float]]:
     utia = root / "utia"
     if not utia.exists():
         export_utia(ref, utia, format="png", progress=False)
-    sim = ["simulate", "fabric38", "--seconds-per-slice", "4", "--fps", "15", "--resolution", "480x270",
-           "--truth-size", "0", "--workers", "1"]
+    sim = ["simulate", "fabric38", "--seconds-per-slice", "2", "--fps", "10", "--resolution", "320x180",
+           "--truth-size", "4", "--workers", "1"]
+    # a capture that processing handles (every frame-selection rule applies), processed by the kills of process
+    sim_for_process = ["simulate", "fabric38", "--seconds-per-slice", "4", "--fps", "15", "--resolution",
+                       "480x270", "--truth-size", "0", "--workers", "1"]
     return {
         "reconstruct": (["reconstruct", str(slices), "--method", "additive"], root / "out-rec.zarr", 0.0),
         "export": (["export", str(ref), "--format", "utia-png"], root / "out-export", 0.0),
         "import": (["import", str(utia)], root / "out-import.zarr", 0.0),
         "simulate": (sim, root / "out-cap", 0.0),
+        "simulate-for-process": (sim_for_process, root / "cap-for-process", 0.0),
         "process": (["process", str(root / "cap-for-process")], root / "out-proc.zarr", 0.0),
     }
 
@@ -682,10 +686,10 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
     """SIGKILL each command at random moments ``kills`` times; check the output name and a rerun."""
     rng = np.random.default_rng(seed)
     setups = kill_setups(root)
-    commands = commands or list(setups)
+    commands = commands or [c for c in setups if c != "simulate-for-process"]
     if "process" in commands and not (root / "cap-for-process").exists():
-        argv, _, _ = setups["simulate"]
-        subprocess.run(_btfscan(*argv, "--out", str(root / "cap-for-process")), check=True)
+        argv, cap, _ = setups["simulate-for-process"]
+        subprocess.run(_btfscan(*argv, "--out", str(cap)), check=True, stdout=subprocess.DEVNULL)
     results = []
     for cmd in commands:
         argv, out, _ = setups[cmd]
@@ -695,14 +699,16 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
             subprocess.run(_btfscan(*argv, "--out", str(clean)), check=True, stdout=subprocess.DEVNULL)
         duration = time.perf_counter() - t0
         r = KillResult(cmd)
-        for k in range(kills):
+        k = -1
+        while r.kills < kills and k < 3 * kills:  # runs that finish before their kill do not count
+            k += 1
             for p in (out, Path(str(out) + ".partial")):
                 if p.is_dir():
                     shutil.rmtree(p)
                 elif p.exists():
                     p.unlink()
-            # process resumes from its stage cache: the second half of its kills reuse it
-            delay = float(rng.uniform(0.05, 1.0) * duration)
+            # (process keeps its stage cache in OUT.work/, left in place: its reruns resume from it)
+            delay = float(rng.uniform(0.05, 0.9) * duration)
             proc = subprocess.Popen(_btfscan(*argv, "--out", str(out)), stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL, start_new_session=True)
             try:
@@ -715,7 +721,7 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
             if _looks_complete(out):
                 r.complete_after_kill += 1
                 try:
-                    same = _compare(out, clean)
+                    same = same_output(out, clean)
                 except BtfscanError:
                     same = False
                 if not same:
@@ -723,7 +729,7 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
                     r.notes.append(f"kill {k} at {delay:.2f}s: {out.name} looks complete but differs")
             force = ["--force"] if out.exists() else []
             rerun = subprocess.run(_btfscan(*argv, "--out", str(out), *force), capture_output=True, text=True)
-            if rerun.returncode != 0 or not _compare(out, clean):
+            if rerun.returncode != 0 or not same_output(out, clean):
                 r.rerun_failures += 1
                 r.notes.append(f"rerun after kill {k} at {delay:.2f}s: exit {rerun.returncode} "
                                f"{rerun.stderr.strip()[-200:]}")

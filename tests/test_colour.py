@@ -39,9 +39,9 @@ def test_round_trip_and_clipping():
 
 def test_users_share_the_curve():
     """The camera's tone curve, the metrics' look-up table and the linearisation all follow colour-science."""
-    from btfscan.evaluate._metrics import _half_lut
-    from btfscan.process._photometric import linearize
-    from btfscan.simulate._gantry_render import decode_response, encode_response
+    from btfscan.evaluate import image_errors
+    from btfscan.process import linearize
+    from btfscan.simulate import decode_response, encode_response
 
     np.testing.assert_allclose(encode_response(_X, "srgb"), colour.cctf_encoding(_X, function="sRGB"), atol=1e-12)
     np.testing.assert_allclose(decode_response(_X, "srgb"), colour.cctf_decoding(_X, function="sRGB"), atol=1e-12)
@@ -49,6 +49,9 @@ def test_users_share_the_curve():
     np.testing.assert_allclose(linearize(codes, "srgb"), colour.cctf_decoding(codes / 255.0, function="sRGB"),
                                atol=1e-7)
     half = np.arange(0, 15360, 7, dtype=np.uint16).view(np.float16)  # every 7th half float in [0, 1)
-    lut = _half_lut(1.0)
-    np.testing.assert_allclose(lut[half.view(np.uint16)], colour.cctf_encoding(half.astype(np.float64),
-                                                                                function="sRGB"), atol=1e-12)
+    # float16 stacks go through the metrics' table: one single-pixel grey image per value against black,
+    # so each image's sRGB MSE is the square of that value's encoding
+    imgs = np.repeat(half[:, None, None, None], 3, axis=-1)
+    mse_srgb, _, _ = image_errors(np.zeros_like(imgs), imgs, ssim=False)
+    np.testing.assert_allclose(np.sqrt(mse_srgb), colour.cctf_encoding(half.astype(np.float64), function="sRGB"),
+                               atol=1e-12)

@@ -39,6 +39,10 @@ class _Report(HTMLParser):
             self._current = None
 
 
+# with the processing-accuracy tests on one worker: the session's processed capture is built once
+pytestmark = pytest.mark.xdist_group("processed-capture")
+
+
 def _decode(src: str) -> Image.Image:
     assert src.startswith("data:image/png;base64,"), src[:40]
     img = Image.open(io.BytesIO(base64.b64decode(src.split(",", 1)[1])))

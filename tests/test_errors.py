@@ -299,7 +299,7 @@ def _case_video_resolution(T, tmp):
 
 def _case_video_fps(T, tmp):
     cap = _capture(T, tmp)
-    fuzz._tiny_video(cap / "videos" / "diagonal_30_65.avi", fps=12)
+    fuzz.tiny_video(cap / "videos" / "diagonal_30_65.avi", fps=12)
     return _process(cap, tmp), "diagonal_30_65.avi"
 
 

@@ -107,5 +107,5 @@ def test_a_killed_reconstruct_leaves_nothing_that_looks_complete(tmp_path, run_c
             open_imageset(out)
     assert run_cli(argv + (["--force"] if out.exists() else [])) == 0
     reconstruct(slices, tmp_path / "clean.zarr", method="additive", progress=False)
-    assert fuzz._compare(out, tmp_path / "clean.zarr")
+    assert fuzz.same_output(out, tmp_path / "clean.zarr")
     assert killed_while_writing or proc.returncode == 0

@@ -7,6 +7,8 @@ every subpackage's ``_cli`` module, or a part of one such as ``_gantry_cli``). A
 only from its own layer or lower ones (lazy imports inside functions count too), no import cycle
 joins two subpackages, and outside the command line no module reaches into another subpackage's
 private ``_module``. The declared dependencies are the third-party packages the library imports.
+Tests, benchmarks and the demo use only the public API, and only the tests of a command (through
+the ``run_cli`` fixture) call the command line.
 """
 
 from __future__ import annotations
@@ -254,23 +256,17 @@ ROOT = SRC.parent
 #: Files that may reach ``btfscan.cli.main`` directly: the tests of the command line itself, the
 #: ``run_cli`` fixture every other test of a command goes through, and the ``python -m`` entry points
 #: (which are the command line).
-CLI_MAIN_ALLOWED = ("tests/conftest.py", "tests/test_cli.py", "src/btfscan/__main__.py",
-                    "src/btfscan/demo/__main__.py")
+CLI_MAIN_ALLOWED = ("tests/conftest.py", "tests/test_cli.py", "src/btfscan/demo/__main__.py")
 #: Test files whose tests include tests of a command (through the ``run_cli`` fixture); every other
 #: test goes through the library.
 RUN_CLI_ALLOWED = (
-    "tests/test_cli.py", "tests/test_compress.py", "tests/test_demo.py", "tests/test_design.py",
+    "tests/test_compress.py", "tests/test_demo.py", "tests/test_design.py",
     "tests/test_errors.py", "tests/test_evaluate.py", "tests/test_formats.py", "tests/test_fuzz.py",
     "tests/test_materials.py", "tests/test_outputs.py", "tests/test_process_accuracy.py",
     "tests/test_process_pipeline.py", "tests/test_reconstruct.py", "tests/test_render.py",
     "tests/test_sparse.py", "tests/test_studies.py", "tests/test_svbrdf_export.py", "tests/test_tile.py",
     "tests/test_ubo2014.py",
 )
-
-
-def _private(dotted: str) -> bool:
-    """Whether a dotted ``btfscan`` path goes through a private part (``_store``, not ``__version__``)."""
-    return any(p.startswith("_") and not p.startswith("__") for p in dotted.split(".")[1:])
 
 
 def _dotted(node: ast.AST) -> str | None:
@@ -284,11 +280,12 @@ def _dotted(node: ast.AST) -> str | None:
     return None
 
 
-def public_api_problems(path: Path, rel: str, modules: dict[str, Path], *, cli_main: bool = False) -> list[str]:
+def public_api_problems(path: Path, rel: str, *, cli_main: bool = False, own: str | None = None) -> list[str]:
     """Every reach into btfscan's private parts in one file: an import of a private module or name
     (``btfscan.io._store``, ``from btfscan.process import _cache``), an attribute or a dotted string
     (a ``monkeypatch`` target) through one, and ``setattr``/``getattr`` of a private name of a btfscan
-    module; with ``cli_main``, also every use of ``btfscan.cli.main``."""
+    module; with ``cli_main``, also every use of ``btfscan.cli.main``. ``own``: a package whose private
+    modules the file may use (its own)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     bound: dict[str, str] = {}  # local name -> the btfscan module or object it is bound to
     found = []
@@ -316,17 +313,22 @@ def public_api_problems(path: Path, rel: str, modules: dict[str, Path], *, cli_m
             fn = node.func.id if isinstance(node.func, ast.Name) else node.func.attr
             obj, name = node.args[0], node.args[1]
             d = _dotted(obj)
-            if (fn in ("setattr", "getattr", "delattr", "delitem") and d and d.split(".")[0] in bound
+            if (fn in ("setattr", "getattr", "delattr") and d and d.split(".")[0] in bound
                     and isinstance(name, ast.Constant) and isinstance(name.value, str)):
                 head = d.split(".")[0]
                 found.append((node.lineno, f"{bound[head]}{d[len(head):]}.{name.value}"))
-    problems = []
-    for line, target in sorted(set(found)):
-        if _private(target):
-            problems.append(f"{rel}:{line}: reaches {target}, a private part of btfscan (use the public API)")
-        elif cli_main and (target == "btfscan.cli.main" or target.startswith("btfscan.cli.main.")):
-            problems.append(f"{rel}:{line}: calls btfscan.cli.main (a test of a command uses the run_cli fixture)")
-    return problems
+    problems = set()
+    for line, target in found:
+        parts = target.split(".")
+        private = [i for i, p in enumerate(parts) if i and p.startswith("_") and not p.startswith("__")]
+        if private and own and (target == own or target.startswith(own + ".")):
+            continue
+        if private:  # named by the way in: the first private part
+            way_in = ".".join(parts[: private[0] + 1])
+            problems.add((line, f"reaches {way_in}, a private part of btfscan (use the public API)"))
+        elif cli_main and parts[:3] == ["btfscan", "cli", "main"]:
+            problems.add((line, "calls btfscan.cli.main (a test of a command uses the run_cli fixture)"))
+    return [f"{rel}:{line}: {what}" for line, what in sorted(problems)]
 
 
 def _python_files(*folders: str) -> list[tuple[Path, str]]:
@@ -338,30 +340,27 @@ def test_tests_benchmarks_and_the_demo_use_the_public_api():
     ``monkeypatch`` targets), the demo does not reach into another subpackage's private modules, and
     only the command line's own tests and the ``run_cli`` fixture call ``btfscan.cli.main``
     (CONTRIBUTING.md, "Layout")."""
-    modules = _modules(SRC)
     problems = []
     for f, rel in _python_files("tests", "benchmarks"):
         if rel == "tests/test_layers.py":
             continue  # its strings are fixtures of the checker
-        problems += public_api_problems(f, rel, modules, cli_main=rel not in CLI_MAIN_ALLOWED)
+        problems += public_api_problems(f, rel, cli_main=rel not in CLI_MAIN_ALLOWED)
     for f, rel in _python_files("src/btfscan/demo"):
-        own = [p for p in public_api_problems(f, rel, modules, cli_main=rel not in CLI_MAIN_ALLOWED)
-               if "btfscan.demo." not in p.split(" reaches ")[-1][:14]]
-        problems += own
+        problems += public_api_problems(f, rel, cli_main=rel not in CLI_MAIN_ALLOWED, own="btfscan.demo")
     assert not problems, "\n".join(problems)
 
 
 def test_only_tests_of_a_command_use_the_run_cli_fixture():
-    problems = []
+    """The ``run_cli`` fixture is asked for only in the files named in RUN_CLI_ALLOWED, and each of
+    them asks for it (the list names exactly the test files with tests of a command)."""
+    users = set()
     for f, rel in _python_files("tests"):
-        if rel in RUN_CLI_ALLOWED or rel == "tests/conftest.py":
-            continue
         for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 if "run_cli" in [a.arg for a in node.args.args + node.args.kwonlyargs]:
-                    problems.append(f"{rel}:{node.lineno}: {node.name} uses run_cli (name the file in RUN_CLI_ALLOWED "
-                                    "when its tests are tests of a command)")
-    assert not problems, "\n".join(problems)
+                    users.add(rel)
+    assert sorted(users - set(RUN_CLI_ALLOWED)) == [], "tests of a command: name the file in RUN_CLI_ALLOWED"
+    assert sorted(set(RUN_CLI_ALLOWED) - users) == [], "named in RUN_CLI_ALLOWED but never asks for run_cli"
 
 
 def test_the_public_api_checker_finds_each_way_in(tmp_path):
@@ -380,7 +379,16 @@ def test_the_public_api_checker_finds_each_way_in(tmp_path):
         "    monkeypatch.setattr(bp, '_BAND', 3)\n"
         "    monkeypatch.setattr(bp, 'BAND', 3)\n"
     )
-    got = [p.split(": ", 1)[0] + " " + p.split(" ")[2] for p in public_api_problems(f, "t.py", {}, cli_main=True)]
-    assert got == ["t.py:1 btfscan.io._store,", "t.py:2 btfscan.process._cache,", "t.py:3 btfscan.process._select,",
-                   "t.py:3 btfscan.process._select.scan_video,", "t.py:6 btfscan.cli.main", "t.py:7 btfscan.process._stages,",
-                   "t.py:7 btfscan.process._stages.fit,", "t.py:10 btfscan.reconstruct._lm.solve,", "t.py:11 btfscan.process._BAND,"]
+    got = public_api_problems(f, "t.py", cli_main=True)
+    private = "a private part of btfscan (use the public API)"
+    assert got == [
+        f"t.py:1: reaches btfscan.io._store, {private}",
+        f"t.py:2: reaches btfscan.process._cache, {private}",
+        f"t.py:3: reaches btfscan.process._select, {private}",
+        "t.py:6: calls btfscan.cli.main (a test of a command uses the run_cli fixture)",
+        f"t.py:7: reaches btfscan.process._stages, {private}",
+        f"t.py:10: reaches btfscan.reconstruct._lm, {private}",
+        f"t.py:11: reaches btfscan.process._BAND, {private}",
+    ]
+    assert public_api_problems(f, "t.py", cli_main=False)[3].startswith("t.py:7:")  # the CLI allowed
+    assert len(public_api_problems(f, "t.py", cli_main=True, own="btfscan.process")) == 3  # its own package

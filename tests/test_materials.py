@@ -235,19 +235,21 @@ def test_write_reference_and_cli_end_to_end(tmp_path, capsys, run_cli):
     assert not (tmp_path / "x.zarr").exists()
 
 
-def test_write_reference_in_bands_matches_evaluate(tmp_path, monkeypatch):
+def test_write_reference_in_bands_matches_evaluate(tmp_path):
+    from btfscan import BtfscanError
     from btfscan.io import open_imageset
-    from btfscan.materials import _reference, write_reference
+    from btfscan.materials import write_reference
 
-    monkeypatch.setattr(_reference, "_BAND_TEXELS", 40)
-    monkeypatch.setattr(_reference, "_BAND_ROWS", 3)  # bands of 3 rows, the last one partial
     m = get_material("sandpaper01")
-    path = write_reference(m, tmp_path / "b.zarr", size=(10, 8), pitch_mm=0.03, progress=False)
+    path = write_reference(m, tmp_path / "b.zarr", size=(10, 8), pitch_mm=0.03, progress=False,
+                           band_rows=3)  # bands of 3 rows, the last one partial
     ds = open_imageset(path)
     assert ds.shape == (6561, 10, 8, 3)
     idx = [0, 7, 81 * 40 + 33, 6560]
     np.testing.assert_allclose(np.stack([ds.image(n) for n in idx]),
                                m.evaluate(UTIA[idx], size=(10, 8), pitch_mm=0.03), rtol=2e-3, atol=2e-4)
+    with pytest.raises(BtfscanError, match="band_rows"):
+        write_reference(m, tmp_path / "c.zarr", size=(10, 8), band_rows=0, progress=False)
 
 
 def _point_frames(m, size, pitch):
@@ -304,15 +306,15 @@ def test_fast_kernel_sees_edited_tables():
 
 
 def test_polynomial_atan2_of_the_fast_kernel():
-    from btfscan.materials._fast import _atan2
+    from btfscan.materials import fast_atan2
 
     ang = np.linspace(-np.pi, np.pi, 2001)
     for r in (1e-3, 1.0, 7.0):
         y, x = r * np.sin(ang), r * np.cos(ang)
-        got = np.array([_atan2(a, b) for a, b in zip(y, x)])
+        got = np.array([fast_atan2(a, b) for a, b in zip(y, x)])
         err = np.angle(np.exp(1j * (got - np.arctan2(y, x))))  # modulo 2π (±π are the same)
         assert np.abs(err).max() < 2e-5
-    assert _atan2(0.0, 0.0) == 0.0
+    assert fast_atan2(0.0, 0.0) == 0.0
 
 
 def test_supersampled_texels_are_the_mean_over_their_area(tmp_path):

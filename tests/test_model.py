@@ -180,7 +180,7 @@ def test_residual_step_reproduces_the_samples():
     # noise per distinct direction (slices that cross share their samples)
     _, inv = np.unique(np.round(DIRS, 6), axis=0, return_inverse=True)
     noise = np.random.default_rng(3).normal(0, 0.01, (inv.max() + 1,) + clean.shape[1:])[inv.ravel()]
-    x = np.maximum(clean + noise, 0).astype(np.float32).reshape(240, 3, 4, 3)
+    x = np.maximum(clean + noise, 0).astype(np.float32).reshape(240, 3, -1, 3)
     add = prepare("additive", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, target_directions=DIRS,
                   extrapolation="constant")
     assert np.abs(add.apply(x) - x).max() < 1e-5  # the linear map reproduces consistent samples

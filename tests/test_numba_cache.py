@@ -25,7 +25,7 @@ def test_a_changed_callee_module_recompiles_the_caller(tmp_path):
     body = textwrap.dedent("""\
         import numba
         from nbpkg.a import f
-        from btfscan.reconstruct._numba_cache import flush_if_changed
+        from btfscan.reconstruct import flush_if_changed
 
         @numba.njit(cache=True)
         def g(x):

@@ -14,7 +14,8 @@ import zarr
 from btfscan.studies import error_budget, model_images
 from btfscan.studies import process_accuracy as accuracy
 
-pytestmark = pytest.mark.slow
+# one worker builds the session's processed capture for every test that uses it (make test: --dist loadgroup)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("processed-capture")]
 
 
 def test_processing_meets_the_direction_exposure_and_colour_targets(processed_capture):

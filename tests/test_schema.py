@@ -9,7 +9,7 @@ import pytest
 
 from btfscan import BtfscanError
 from btfscan.io import default_rig, rig_from_dict, rig_to_dict
-from btfscan.io._schema import read_dataclass, setting, to_toml
+from btfscan.io import read_dataclass, setting, to_toml
 
 
 @dataclass(frozen=True)

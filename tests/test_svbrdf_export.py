@@ -186,8 +186,8 @@ def test_gltf_rereads_and_textures_equal_maps(tmp_path):
         np.testing.assert_array_equal(got, m)
 
 
-def test_refuses_btf_without_maps_and_existing_output(tmp_path):
-    from btfscan.cli import main
+def test_refuses_btf_without_maps_and_existing_output(tmp_path, run_cli):
+    main = run_cli
 
     src = write_imageset(tmp_path / "a.zarr", np.zeros((3, 2, 2, 3), np.float32), btf_directions()[:3],
                          kind="btf", sampling="custom")

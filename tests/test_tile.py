@@ -206,9 +206,8 @@ def test_seam_energy_reference_values():
 
 
 # --- CLI -----------------------------------------------------------------------------------------------------
-def test_cli(tmp_path, capsys):
-    from btfscan.cli import main
-
+def test_cli(tmp_path, capsys, run_cli):
+    main = run_cli
     path, _, _ = _periodic_btf(tmp_path, n=6)
     out = tmp_path / "cli.zarr"
     assert main(["tile", str(path), "--out", str(out), "--quiet"]) == 0

@@ -56,7 +56,8 @@ def mean_abrdf(path: str | os.PathLike) -> NDArray[np.float32]:
     """The mean over texels of each image of a UTIA-sampled BTF, as an (81, 81, 3) image.
 
     Rows are the view directions and columns the light directions, both in the
-    order of the UTIA sampling (``docs/conventions.md``, "Samplings"; paper Fig. 1-b).
+    order of the UTIA sampling (paper Fig. 1-b; ``docs/conventions.md``, "The UTIA
+    81 sampling and the 81×81 BTF order").
     """
     from btfscan.io import open_imageset
 
@@ -87,10 +88,11 @@ def captured_grid(path: str | os.PathLike, *, per_slice: int = 6, crop: int = 96
     return np.concatenate(rows, axis=0)
 
 
-def _auto_exposure(*images: NDArray) -> float:
+def _auto_exposure(*images: NDArray, white: float = 0.95) -> float:
+    """The exposure that maps the 99.5th percentile of ``images`` to ``white`` (within ×0.25 to ×8)."""
     v = np.concatenate([np.asarray(im, np.float32).ravel() for im in images])
     hi = float(np.percentile(v, 99.5)) if v.size else 1.0
-    return 1.0 if hi <= 0 else min(8.0, max(0.25, 0.95 / hi))
+    return 1.0 if hi <= 0 else min(8.0, max(0.25, white / hi))
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
@@ -132,7 +134,8 @@ def material_sections(r: dict[str, Any]) -> str:
     renders = r["renders"]
     out = []
     # --- Fig. 6 -----------------------------------------------------------------------------------------
-    exp = _auto_exposure(renders["reference"])
+    # renderings a little below white: the sRGB curve flattens the texture's contrast near 1
+    exp = _auto_exposure(renders["reference"], white=0.75)
     methods = r["settings"]["methods"]
     zoom = max(1, 256 // max(renders["reference"].shape[:2]))
     figs = []
@@ -163,7 +166,8 @@ def material_sections(r: dict[str, Any]) -> str:
     figs = "".join(_figure(png_data(a, exposure=exp_ab, scale=4), _label(n)) for n, a in ab.items())
     out.append(_section("abrdf", mat, f"<div class='row'>{figs}</div><p>Each pixel is the mean over the tile's "
                         "texels of one image: rows are the 81 view directions, columns the 81 light directions, "
-                        f"in the order of the UTIA sampling (θ rings 0°, 15°, …, 75°); exposure ×{exp_ab:.2f}.</p>"))
+                        "in the order of the UTIA sampling (θ rings 0°, 15°, …, 75°); "
+                        f"exposure ×{exp_ab:.2f}.</p>"))
     # --- Fig. 5 -----------------------------------------------------------------------------------------
     grid = captured_grid(r["paths"]["captured"])
     out.append(_section("captured", mat, _figure(png_data(grid, exposure=_auto_exposure(grid)),
@@ -219,7 +223,8 @@ def material_sections(r: dict[str, Any]) -> str:
         ["colour, flat fields, write", sum(pst.get(k, 0.0) for k in ("colour", "flatten", "write")), None,
          "not timed in the paper"],
         ["tiling (captured slices)", st.get("tiling (capture)"), paper["tiling"], "features, period, seams, write"],
-        ["reconstruction, s per texel", r["reconstruction_s_per_texel"], PAPER_RECONSTRUCTION_S_PER_TEXEL, "every method on the capture tile"],
+        ["reconstruction, s per texel", r["reconstruction_s_per_texel"], PAPER_RECONSTRUCTION_S_PER_TEXEL,
+         "every method on the capture tile"],
         ["processing in all", pst.get("total"), 36 * 60.0, "paper: 36 min"],
     ]
     rows += [[f"demo: {k}", v, None, ""] for k, v in st.items() if k not in ("simulate", "tiling (capture)")]

@@ -56,7 +56,7 @@ class DemoSettings:
     truth_size: int = 48
     render_size: int = 320
     methods: tuple[str, ...] = ("additive", "model")
-    scene: str = "sphere-directional"
+    scene: str = "sphere-point"
     seed: int = 0
     gantry: Any = None  # btfscan.simulate.GantrySettings
     process: Any = None  # btfscan.process.ProcessSettings

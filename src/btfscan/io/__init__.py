@@ -89,6 +89,9 @@ __all__ += ["export_utia", "import_utia", "scan_utia", "utia_names"]
 __all__ += ["OUTPUT_KINDS", "PARTIAL_SUFFIX", "check_output", "commit_output", "is_btfscan_output",
             "partial_path", "prepare_output"]
 from btfscan.io._markdown import read_markdown_block, write_markdown_block  # noqa: E402
+from btfscan.io._schema import read_dataclass, setting, to_toml  # noqa: E402
+
+__all__ += ["read_dataclass", "setting", "to_toml"]
 
 __all__ += ["read_markdown_block", "write_markdown_block"]
 from btfscan.io._factorised import (  # noqa: E402

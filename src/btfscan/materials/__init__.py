@@ -12,6 +12,7 @@ non-local, non-reciprocal effects of real samples. See ``docs/materials.md``.
 ((1, 2, 2, 3), 0.5)
 """
 
+from btfscan.materials._fast import fast_atan2
 from btfscan.materials._library import (
     ANALYTIC_MATERIALS,
     REFERENCE_MATERIALS,
@@ -26,6 +27,7 @@ __all__ = [
     "REFERENCE_MATERIALS",
     "DEFAULT_PITCH_MM",
     "Material",
+    "fast_atan2",
     "get_material",
     "list_materials",
     "write_reference",

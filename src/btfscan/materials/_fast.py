@@ -60,8 +60,8 @@ def build_fast_tables(tab: np.ndarray, hgt: np.ndarray, hor: np.ndarray) -> dict
 
 
 @njit(cache=True, fastmath=_FM, inline="always")
-def _atan2(y, x):
-    """atan2 by a minimax polynomial, |error| < 1e-5 rad."""
+def fast_atan2(y, x):
+    """atan2 by a minimax polynomial, |error| < 1e-5 rad (a numba kernel of the fast evaluation path)."""
     ax = abs(x)
     ay = abs(y)
     mx = max(ax, ay)
@@ -276,7 +276,7 @@ def shade_frame_fast(quad, tab, horp, flags, dx, dy, hmin, hmax, X, Y, WI, WO, p
             for k in range(KT):
                 t[k] = a00 * r00[k] + a01 * r01[k] + a10 * r10[k] + a11 * r11[k]
             # ---- horizon codes along the light azimuth: bins a0, a0 + 1, (sharp, blurred)
-            a = _atan2(ly, lx) * abins
+            a = fast_atan2(ly, lx) * abins
             fa = math.floor(a)
             wa = a - fa
             a0 = int(fa) & (na - 1)  # na is a power of two

@@ -29,6 +29,7 @@ def write_reference(
     origin_mm: Sequence[float] = (0.0, 0.0),
     seed: int = 0,
     supersample: int = 1,
+    band_rows: int | None = None,
     progress: bool = True,
     overwrite: bool = False,
 ) -> Path:
@@ -40,7 +41,10 @@ def write_reference(
     UTIA references are to the rig's 340 DPI; paper §V).
 
     Images are computed one view at a time (81 lights per view, the store's
-    chunking), so memory stays at a few view blocks whatever the patch size.
+    chunking), so memory stays at a few view blocks whatever the patch size; a
+    patch of more than 256² texels is computed in bands of rows (multiples of
+    the store's 64-row chunks), or in bands of ``band_rows`` rows when given
+    (fewer rows, less memory).
     An existing store at ``out_path`` is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
     """
     from btfscan.io import check_output, create_imageset
@@ -67,9 +71,14 @@ def write_reference(
     }
     # bounded memory: one view (81 images = one store chunk along N) at a time, in
     # bands of rows (multiples of the store's 64-row chunks) for large patches
-    band = H if H * W * ss * ss <= _BAND_TEXELS else max(_BAND_ROWS, (_BAND_TEXELS // W) // _BAND_ROWS * _BAND_ROWS)
-    if ss > 1 and band * W * ss * ss > 4 * _BAND_TEXELS:  # keep the fine band's memory bounded
-        band = max(1, (4 * _BAND_TEXELS) // (W * ss * ss))
+    if band_rows is not None:
+        if int(band_rows) != band_rows or band_rows < 1:
+            raise BtfscanError(f"band_rows must be a whole number >= 1, got {band_rows}")
+        band = int(band_rows)
+    else:
+        band = H if H * W * ss * ss <= _BAND_TEXELS else max(_BAND_ROWS, (_BAND_TEXELS // W) // _BAND_ROWS * _BAND_ROWS)
+        if ss > 1 and band * W * ss * ss > 4 * _BAND_TEXELS:  # keep the fine band's memory bounded
+            band = max(1, (4 * _BAND_TEXELS) // (W * ss * ss))
     buf = np.empty((81, min(band, H) * ss, W * ss, 3), np.float32)
     L = np.ascontiguousarray(vecs)
     with create_imageset(out_path, directions=dirs, height=H, width=W, kind="btf", sampling="utia81",

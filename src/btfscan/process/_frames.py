@@ -465,4 +465,9 @@ def decode_frames(
     if want.size == 0:
         return np.zeros((0, 0, 0, 3), np.uint8)
     got = dict(iter_frames(path, want, progress=progress, label=label))
+    shape = got[int(want[0])].shape
+    odd = next((int(k) for k in want if got[int(k)].shape != shape), None)
+    if odd is not None:
+        raise BtfscanError(f"{path}: frame {odd} is {got[odd].shape[1]}×{got[odd].shape[0]}, frame {int(want[0])} "
+                           f"is {shape[1]}×{shape[0]}; expected one frame size (corrupt video?)")
     return np.stack([got[int(k)] for k in want])

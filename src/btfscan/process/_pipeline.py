@@ -2,7 +2,7 @@
 
 :func:`process_capture` runs one function per stage (:mod:`btfscan.process._stages`,
 :mod:`btfscan.process._select`, :mod:`btfscan.process._slice`); the cached ones are stored in
-``<out>.work/`` under a key of their inputs and settings (:func:`btfscan.process._cache.stage_key`):
+``<out>.work/`` under a key of their inputs and settings (:func:`btfscan.process.stage_key`):
 
   calibrate   checkerboard stills/video -> camera intrinsics and distortion
   scan        per slice: reduced-size decode -> brightness, sharpness, saturation per frame

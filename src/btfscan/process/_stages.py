@@ -1,8 +1,8 @@
 """The whole-capture stages of the processing pipeline (paper §IV-C; ``docs/processing.md``).
 
 Each stage is one function with typed inputs and outputs; the cached ones take the
-:class:`~btfscan.process._cache.StageCache` and key their result with
-:func:`~btfscan.process._cache.stage_key`:
+:class:`~btfscan.process.StageCache` and key their result with
+:func:`~btfscan.process.stage_key`:
 
 - :func:`load_inputs`: the capture folder, its targets and its videos, checked against the rig
 - :func:`calibrate_stage`: camera intrinsics and distortion (cached)

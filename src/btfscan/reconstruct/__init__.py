@@ -26,6 +26,7 @@ from btfscan.reconstruct._run import reconstruct, to_float16
 
 from btfscan.reconstruct import _model  # noqa: F401  (registers "model")
 from btfscan.reconstruct._fit import fit_model
+from btfscan.reconstruct._numba_cache import flush_if_changed
 from btfscan.reconstruct._reflectance import (
     MAP_CHANNELS,
     N_PARAMS,
@@ -38,6 +39,7 @@ from btfscan.reconstruct._reflectance import (
 )
 
 __all__ = [
+    "flush_if_changed",
     "EXTRAPOLATIONS",
     "MAP_CHANNELS",
     "METHODS",

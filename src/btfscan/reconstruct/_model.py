@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
+from btfscan.reconstruct._bound import DEFAULT_CONE_DEG, ExtrapolationBound
 from btfscan.reconstruct._fit import fit_model
 from btfscan.reconstruct._reflectance import evaluate_model, parameter_maps
 from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, prepare, register_method
@@ -95,7 +96,9 @@ class ModelPrepared(Prepared):
         n_starts: int,
         tol: float = 1e-3,
         shrink: str = "r2",
+        bound: ExtrapolationBound | None = None,
     ):
+        self.bound = bound
         self.tol = float(tol)
         self.shrink = shrink
         self.slice_directions = np.asarray(slice_directions, dtype=np.float64)
@@ -177,7 +180,22 @@ class ModelPrepared(Prepared):
                     out *= kappa[None, :, :, None]
                 out += self.residual.apply(res)
             np.maximum(out, 0.0, out=out)
+        if self.bound is not None:
+            self.bound.clamp(params, np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0),
+                             evaluate_model(self.slice_directions, params), out)
         return out  # finite by construction (sanitised inputs, bounded parameters)
+
+    def extrapolation_bound(self, block: Any) -> NDArray[np.float32]:
+        """The bound U (T, h, w, 3) that ``bound=True`` holds the outputs to: +inf where it does not
+        apply (both elevations measured, or a fit its half-vector neighbours confirm), elsewhere the
+        larger of the lobe bound and the linear method's value (docs/model.md, "Bounded
+        extrapolation"). Needs ``bound=True``."""
+        if self.bound is None:
+            raise BtfscanError("method 'model': extrapolation_bound needs the option bound=True")
+        x = self._check(block)
+        params, _ = self.fit(x)
+        return self.bound.values(params, np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0),
+                                 evaluate_model(self.slice_directions, params))
 
     def maps(self, block: Any) -> dict[str, NDArray[np.float32]]:
         x = self._check(block)
@@ -206,7 +224,12 @@ class ModelMethod:
     R² over the samples; "none": κ = 1), ``residual_extrapolation`` ("constant"
     by default; None follows ``extrapolation``), and any option of the residual
     method (passed on). Either way the samples are reproduced wherever L
-    reproduces them.
+    reproduces them. ``bound`` (default True): at targets whose light or view elevation is not
+    a measured one (``bound_where="unmeasured"``; ``"extrapolated"``: only those outside the measured
+    range) the output may not exceed the larger of the linear method's value and what the lobe measured near
+    the same half-vector (within ``bound_cone_deg``, default 15°) gains from shadowing-masking,
+    Fresnel and foreshortening alone (docs/model.md, "Bounded extrapolation"; the linear methods
+    are those of paper §III).
     """
 
     #: the model fits values with their cosine; the residual method gets ``cosine``
@@ -224,8 +247,18 @@ class ModelMethod:
         tol: float = 1e-3,
         shrink: str = "r2",
         residual_extrapolation: str | None = "constant",
+        bound: bool = True,
+        bound_cone_deg: float = DEFAULT_CONE_DEG,
+        bound_where: str = "unmeasured",
         **residual_options: Any,
     ):
+        if bound_where not in ("extrapolated", "unmeasured"):
+            raise BtfscanError(f"method 'model': bound_where must be 'extrapolated' or 'unmeasured', got {bound_where!r}")
+        self.bound_where = bound_where
+        if not (isinstance(bound_cone_deg, (int, float)) and 0.0 < float(bound_cone_deg) <= 90.0):
+            raise BtfscanError(f"method 'model': bound_cone_deg must lie in (0, 90] degrees, got {bound_cone_deg!r}")
+        self.bound = bool(bound)
+        self.bound_cone_deg = float(bound_cone_deg)
         if shrink not in ("r2", "none"):
             raise BtfscanError(f"method 'model': shrink must be 'r2' or 'none', got {shrink!r}")
         if residual_extrapolation not in (None, "linear", "constant"):
@@ -263,8 +296,9 @@ class ModelMethod:
         cosine: bool = False,
     ) -> ModelPrepared:
         inner: Prepared | None = None
-        if self.residual:
-            inner = prepare(
+        linear: Prepared | None = None
+        if self.residual or self.bound:
+            linear = prepare(
                 self.residual_method,
                 slice_directions=slice_directions,
                 slice_index=slice_index,
@@ -274,8 +308,17 @@ class ModelMethod:
                 cosine=cosine,
                 **self.residual_options,
             )
+            inner = linear
             if isinstance(inner, LinearPrepared):
                 inner = LinearPrepared(inner.matrix, clamp=False)  # residuals are signed
+        if not self.residual:
+            inner = None
+        bound = None
+        if self.bound:
+            if not isinstance(linear, LinearPrepared):
+                raise BtfscanError(f"method 'model': bound=True needs a linear residual_method, got {self.residual_method!r}")
+            bound = ExtrapolationBound(slice_directions, target_directions, linear.matrix, cone_deg=self.bound_cone_deg,
+                                         where=self.bound_where)
         return ModelPrepared(
             slice_directions=slice_directions,
             target_directions=target_directions,
@@ -286,4 +329,5 @@ class ModelMethod:
             n_starts=self.n_starts,
             tol=self.tol,
             shrink=self.shrink,
+            bound=bound,
         )

@@ -29,6 +29,7 @@ from btfscan.studies._compare import (
     compare_methods,
     comparison_markdown,
     population_samples,
+    compare_population,
     run_comparison,
     update_markdown as write_comparison_markdown,
 )
@@ -103,6 +104,7 @@ __all__ = [
     "numba_threads",
     "population",
     "population_samples",
+    "compare_population",
     "process_accuracy",
     "quality_markdown",
     "quality_table",

@@ -95,6 +95,29 @@ def population_samples(*, count_per_kind: int = 8, seed: int = 3, arm_offset: fl
     return x, dirs, idx, rig_slices(arm_offset=arm_offset), ref
 
 
+def compare_population(
+    *,
+    count_per_kind: int = 200,
+    seed: int = 3,
+    arm_offset: float = DEFAULT_ARM_OFFSET_DEG,
+    methods: Sequence[tuple[str, str, dict]] = (("additive", "additive", {}), ("model", "model", {})),
+    threads: int | None = 1,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """{family or "all": {label: scores}} of every method on the analytic population, per family of
+    :data:`KINDS` and over all texels: :func:`score` without SSIM (the texels are not an image), so
+    ``psnr_linear_global_db`` is the PSNR of the total MSE over the family's texels and all 6561 images.
+    """
+    x, d, k, sl, ref = population_samples(count_per_kind=count_per_kind, seed=seed, arm_offset=arm_offset)
+    out: dict[str, dict[str, dict[str, float]]] = {kind: {} for kind in (*KINDS, "all")}
+    with numba_threads(threads):
+        for label, name, opts in methods:
+            rec = prepare(name, slice_directions=d, slice_index=k, slices=sl, **opts).apply(x)
+            for j, kind in enumerate(KINDS):
+                out[kind][label] = score(ref[:, j : j + 1], rec[:, j : j + 1], ssim=False)
+            out["all"][label] = score(ref, rec, ssim=False)
+    return out
+
+
 COMPARE_METHODS: tuple[tuple[str, str, dict], ...] = (
     ("isotropic", "isotropic", {}),
     ("additive", "additive", {}),
@@ -170,15 +193,18 @@ def comparison_markdown(res: dict[str, Any]) -> str:
     tuned, held = st["tuned"], st["held_out"]
     f = lambda v, n=2: "–" if not math.isfinite(v) else f"{v:.{n}f}"  # noqa: E731
     out = [f"Materials tuned on: {', '.join(tuned) or '(none)'}; held out: {', '.join(held) or '(none)'}. "
-           f"{st['size']}×{st['size']} texels; means over materials of the mean-over-images PSNR; "
+           f"{st['size']}×{st['size']} texels; means over materials of the mean-over-images PSNR "
+           "(\"global\": of the PSNR of the total MSE over all images and texels of each set); "
            "SSIM on sRGB; groups of `btfscan evaluate` (measured, interpolated, extrapolated).", "",
            "| α | method | tuned lin | held-out lin | held-out sRGB | held-out SSIM | held-out lin meas. | "
            f"held-out lin interp. | held-out lin extrap. | all {len(st['materials'])} lin | "
-           f"all {len(st['materials'])} sRGB | population lin |",
-           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           f"all {len(st['materials'])} lin global | all {len(st['materials'])} sRGB | population lin | "
+           "population lin global |",
+           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for akey, per in results.items():
         for lab in st["labels"]:
             pop = per.get("population", {}).get(lab, {}).get("psnr_linear_db", float("nan"))
+            popg = per.get("population", {}).get(lab, {}).get("psnr_linear_global_db", float("nan"))
             out.append(
                 f"| {akey[6:]} | {lab} | {f(_mean(per, tuned, lab, 'psnr_linear_db'))} | "
                 f"{f(_mean(per, held, lab, 'psnr_linear_db'))} | {f(_mean(per, held, lab, 'psnr_db'))} | "
@@ -186,7 +212,8 @@ def comparison_markdown(res: dict[str, Any]) -> str:
                 f"{f(_mean(per, held, lab, 'psnr_linear_interpolated_db'))} | "
                 f"{f(_mean(per, held, lab, 'psnr_linear_extrapolated_db'))} | "
                 f"{f(_mean(per, st['materials'], lab, 'psnr_linear_db'))} | "
-                f"{f(_mean(per, st['materials'], lab, 'psnr_db'))} | {f(pop)} |")
+                f"{f(_mean(per, st['materials'], lab, 'psnr_linear_global_db'))} | "
+                f"{f(_mean(per, st['materials'], lab, 'psnr_db'))} | {f(pop)} | {f(popg)} |")
     # per-material linear PSNR
     sets = list(st["materials"]) + (["population"] if st["population"] else [])
     out += ["", "Linear PSNR per material (* = tuned on):", "",
@@ -195,6 +222,13 @@ def comparison_markdown(res: dict[str, Any]) -> str:
     for akey, per in results.items():
         for lab in st["labels"]:
             out.append(f"| {akey[6:]} | {lab} | " + " | ".join(f(per[n][lab]["psnr_linear_db"]) for n in sets) + " |")
+    out += ["", "Global linear PSNR (of the total MSE) per material:", "",
+            "| α | method | " + " | ".join(n + ("*" if n in tuned else "") for n in sets) + " |",
+            "|---|---|" + "---:|" * len(sets)]
+    for akey, per in results.items():
+        for lab in st["labels"]:
+            out.append(f"| {akey[6:]} | {lab} | "
+                       + " | ".join(f(per[n][lab].get("psnr_linear_global_db", float("nan"))) for n in sets) + " |")
     # where model loses
     worse = []
     for akey, per in results.items():

@@ -109,12 +109,13 @@ def design_markdown(result: dict[str, Any]) -> str:
     """The study as a Markdown table (means over materials) plus per-material linear PSNR and the choice."""
     st, rows, rec = result["settings"], result["rows"], result["recommended"]
     cos = "+cos" if st["cosine"] else ""
-    lines = ["| elevations | method | α | PSNR lin | PSNR sRGB | SSIM | lin measured | lin interpolated | "
-             "lin extrapolated |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| elevations | method | α | PSNR lin | PSNR lin global | PSNR sRGB | SSIM | lin measured | "
+             "lin interpolated | lin extrapolated |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     f = lambda v, n=2: "–" if v is None or not math.isfinite(v) else f"{v:.{n}f}"  # noqa: E731
     for r in rows:
         lines.append(f"| {r['elevations'][0]:g}/{r['elevations'][1]:g} | {r['method']}{cos} | {r['alpha']:g} | "
-                     f"{f(r['psnr_linear_db'])} | {f(r['psnr_db'])} | {f(r['ssim'], 3)} | "
+                     f"{f(r['psnr_linear_db'])} | {f(r.get('psnr_linear_global_db', float('nan')))} | "
+                     f"{f(r['psnr_db'])} | {f(r['ssim'], 3)} | "
                      f"{f(r['psnr_linear_measured_db'])} | {f(r['psnr_linear_interpolated_db'])} | "
                      f"{f(r['psnr_linear_extrapolated_db'])} |")
     names = st["materials"]

@@ -9,6 +9,15 @@ in the value convention of ``docs/conventions.md`` (cosine of the light included
 ``fibre``     Lambert + Kajiya–Kay-like fibre highlight around a tangent direction
 ``retro``     Oren–Nayar-like rough diffuse with a back-scattering lobe
 ``shadowed``  Lambert + isotropic lobe, attenuated by a groove (cast shadow / masking)
+``facet``     a tilted facet (normal tilt 20–40°) with a GGX lobe at the bottom of a pit: light below
+              the rim is shadowed, view below it masked (the rim higher behind the facet than in front),
+              so its highlight fades towards grazing angles where a bare lobe's would grow
+``glint``     Lambert + a very narrow GGX lobe (α 0.01–0.03, narrower than the rig resolves) centred on
+              the half-vector of one rig sample: a glint that one sample (and its neighbours) sees
+``midpeak``   Lambert + a narrow GGX lobe (α 0.05–0.12) whose specular peak lies at elevations between
+              the measured 30° and 65° (half-vector tilted 3–12°): the samples do not bracket the peak
+
+The last three are built to provoke extrapolation (docs/model.md, "Bounded extrapolation").
 
 Only ``ggx`` is in the ``model`` method's own family (with the same normal for
 diffuse and lobe); the others test how the fit degrades outside it.
@@ -28,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from btfscan.geometry import DEFAULT_ARM_OFFSET_DEG, SliceKind, angles_to_vectors, rig_slices, wrap_degrees
 
-KINDS: tuple[str, ...] = ("lambert", "ward", "ggx", "fibre", "retro", "shadowed")
+KINDS: tuple[str, ...] = ("lambert", "ward", "ggx", "fibre", "retro", "shadowed", "facet", "glint", "midpeak")
 
 
 def rig_sample_directions(
@@ -191,7 +200,23 @@ def _shadowed(l, v, p):
     return base * (vis(l) * vis(v))[:, None]
 
 
-_EVAL = {"lambert": _lambert, "ward": _ward, "ggx": _ggx, "fibre": _fibre, "retro": _retro, "shadowed": _shadowed}
+def _facet(l, v, p):
+    # a GGX facet at the bottom of a pit: directions below the pit's rim are blocked (shadowing of
+    # l, masking of v), the rim higher behind the facet (the side it turns away from, −a) than in
+    # front of it, so grazing light or view from any side loses the highlight
+    a = p["tilt_dir"]
+
+    def vis(x):
+        xa = x @ a
+        elev = np.arcsin(np.clip(x[:, 2], -1.0, 1.0))
+        rim = np.where(xa >= 0.0, p["horizon_front"], p["horizon"])
+        return 1.0 / (1.0 + np.exp(-(elev - rim) / 0.06))
+
+    return _ggx(l, v, p) * (vis(l) * vis(v))[:, None]
+
+
+_EVAL = {"lambert": _lambert, "ward": _ward, "ggx": _ggx, "fibre": _fibre, "retro": _retro, "shadowed": _shadowed,
+         "facet": _facet, "glint": _ggx, "midpeak": _ggx}
 
 
 def random_texel(kind: str, rng: np.random.Generator) -> Texel:
@@ -215,9 +240,31 @@ def random_texel(kind: str, rng: np.random.Generator) -> Texel:
     elif kind == "retro":
         p = {"albedo": albedo, "sigma": float(rng.uniform(0.2, 0.6)), "kb": float(rng.uniform(0.2, 1.5)),
              "width": float(rng.uniform(0.03, 0.2))}
-    else:
+    elif kind == "shadowed":
         p = {"albedo": albedo * 0.7, "psi": psi, "horizon": float(rng.uniform(math.radians(10), math.radians(40))),
              "alpha": float(rng.uniform(0.1, 0.4)), "ks": rng.uniform(0.05, 0.4) * np.ones(3)}
+    elif kind == "facet":
+        az = rng.uniform(0, 2 * math.pi)
+        a = float(rng.uniform(0.1, 0.35))
+        p = {"normal": _normal(rng.uniform(math.radians(20), math.radians(40)), az), "albedo": albedo * 0.5,
+             "psi": psi, "alpha": (a, a * float(rng.uniform(0.6, 1.0))), "f0": float(rng.uniform(0.04, 0.5)),
+             "ks": rng.uniform(0.2, 0.8) * rng.uniform(0.8, 1.0, 3),
+             "tilt_dir": np.array([math.cos(az), math.sin(az), 0.0]),
+             "horizon": float(rng.uniform(math.radians(25), math.radians(45))),
+             "horizon_front": float(rng.uniform(math.radians(10), math.radians(22)))}
+    elif kind == "glint":
+        d, _ = rig_sample_directions()
+        s = d[rng.integers(len(d))]
+        h = angles_to_vectors(s[0], s[1]) + angles_to_vectors(s[2], s[3])
+        h = np.asarray(h, dtype=np.float64).reshape(3) / np.linalg.norm(h)
+        a = float(rng.uniform(0.01, 0.03))
+        p = {"normal": h, "albedo": albedo * 0.6, "psi": psi, "alpha": (a, a), "f0": float(rng.uniform(0.04, 1.0)),
+             "ks": rng.uniform(0.005, 0.03) * rng.uniform(0.8, 1.0, 3)}
+    else:  # midpeak
+        a = np.exp(rng.uniform(math.log(0.05), math.log(0.12), 2))
+        p = {"normal": _normal(rng.uniform(math.radians(3), math.radians(12)), rng.uniform(0, 2 * math.pi)),
+             "albedo": albedo * 0.5, "psi": psi, "alpha": (float(a[0]), float(a[1])),
+             "f0": float(rng.uniform(0.04, 1.0)), "ks": rng.uniform(0.1, 0.5) * rng.uniform(0.8, 1.0, 3)}
     return Texel(kind, p)
 
 
@@ -226,7 +273,7 @@ def population(count_per_kind: int = 8, *, seed: int = 0, kinds: tuple[str, ...]
 
     >>> pop = population(2, seed=1)
     >>> len(pop), pop[0].kind, pop[-1].kind
-    (12, 'lambert', 'shadowed')
+    (18, 'lambert', 'midpeak')
     """
     rng = np.random.default_rng(seed)
     return [random_texel(k, rng) for k in kinds for _ in range(count_per_kind)]

@@ -115,6 +115,7 @@ def quality_table(
                         "psnr_global_db": res["psnr_global_db"],
                         "ssim": res["ssim"],
                         "psnr_linear_db": res["psnr_linear_db"],
+                        "psnr_linear_global_db": res["psnr_linear_global_db"],
                         "psnr_measured_db": g["measured"]["psnr_db"],
                         "psnr_interpolated_db": g["interpolated"]["psnr_db"],
                         "psnr_extrapolated_db": g["extrapolated"]["psnr_db"],
@@ -159,27 +160,34 @@ def markdown_table(result: dict[str, Any], *, command: str) -> str:
         + ("" if s.get("arm_offset") is None else f" with arm offset α = {s['arm_offset']:g}°")
         + ", extrapolation "
         f"`{s['extrapolation']}`, sRGB at exposure {s['exposure']:g}. PSNR = mean over the 6561 images of per-image "
-        "PSNR (dB); SSIM = mean per-image SSIM; groups by (θi, θv): measured = both 30°/65°, interpolated = both "
+        "PSNR (dB); PSNR linear global = PSNR of the total MSE over all images and texels (linear values), which "
+        "a few badly wrong texels pull down where the mean over images hides them; SSIM = mean per-image SSIM; "
+        "groups by (θi, θv): measured = both 30°/65°, interpolated = both "
         "within [30°, 65°], extrapolated = either outside.",
         "",
-        "| material | method | cos | PSNR sRGB | SSIM | PSNR linear | PSNR meas. | PSNR interp. | PSNR extrap. |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| material | method | cos | PSNR sRGB | SSIM | PSNR linear | PSNR linear global | PSNR meas. | PSNR interp. "
+        "| PSNR extrap. |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['material']} | {r['method']} | {'yes' if r['cosine'] else 'no'} | {_f(r['psnr_db'], 2)} | "
-            f"{_f(r['ssim'], 4)} | {_f(r['psnr_linear_db'], 2)} | {_f(r['psnr_measured_db'], 2)} | "
+            f"{_f(r['ssim'], 4)} | {_f(r['psnr_linear_db'], 2)} | {_f(r.get('psnr_linear_global_db'), 2)} | "
+            f"{_f(r['psnr_measured_db'], 2)} | "
             f"{_f(r['psnr_interpolated_db'], 2)} | {_f(r['psnr_extrapolated_db'], 2)} |"
         )
     # Mean over materials per method / cosine.
     keys = sorted({(r["method"], r["cosine"]) for r in rows}, key=lambda k: (s["methods"].index(k[0]), k[1]))
     if len({r["material"] for r in rows}) > 1:
-        lines += ["", "Mean over materials:", "", "| method | cos | PSNR sRGB | SSIM | PSNR linear |", "|---|---|---:|---:|---:|"]
+        lines += ["", "Mean over materials:", "", "| method | cos | PSNR sRGB | SSIM | PSNR linear | PSNR linear global |",
+                  "|---|---|---:|---:|---:|---:|"]
         for m, c in keys:
             sel = [r for r in rows if r["method"] == m and r["cosine"] == c]
             mean = lambda k: sum(r[k] for r in sel) / len(sel)  # noqa: E731
             lines.append(
-                f"| {m} | {'yes' if c else 'no'} | {mean('psnr_db'):.2f} | {mean('ssim'):.4f} | {mean('psnr_linear_db'):.2f} |"
+                f"| {m} | {'yes' if c else 'no'} | {mean('psnr_db'):.2f} | {mean('ssim'):.4f} | {mean('psnr_linear_db'):.2f} | "
+                + ("–" if any(r.get("psnr_linear_global_db") is None for r in sel) else f"{mean('psnr_linear_global_db'):.2f}")
+                + " |"
             )
     lines += [""]
     return "\n".join(lines)

@@ -124,18 +124,23 @@ def score(
     ssim: bool = True,
 ) -> dict[str, float]:
     """PSNR (linear and sRGB: mean over images of per-image PSNR, peak 1) and SSIM, overall and
-    per elevation group, as ``btfscan evaluate`` defines them."""
+    per elevation group, as ``btfscan evaluate`` defines them; ``psnr_linear_global_db`` and
+    ``psnr_global_db`` (overall and per group) are the PSNR of the total MSE over all images and
+    texels, which a few badly wrong texels pull down where the mean over images hides them."""
     t = btf_directions() if targets is None else targets
     mse_s, mse_l, ss = image_errors(np.asarray(ref, np.float32), np.asarray(rec, np.float32), ssim=ssim)
     p_l = psnr_from_mse(mse_l)
     p_s = psnr_from_mse(mse_s)
     out = {"psnr_linear_db": float(np.mean(p_l)), "psnr_db": float(np.mean(p_s)),
+           "psnr_linear_global_db": float(psnr_from_mse(np.mean(mse_l))),
+           "psnr_global_db": float(psnr_from_mse(np.mean(mse_s))),
            "ssim": float(np.mean(ss)) if ssim else float("nan")}
     g = groups_of(t, elevations)
     for k, name in enumerate(GROUPS):
         sel = g == k
         out[f"psnr_linear_{name}_db"] = float(np.mean(p_l[sel])) if np.any(sel) else float("nan")
         out[f"psnr_{name}_db"] = float(np.mean(p_s[sel])) if np.any(sel) else float("nan")
+        out[f"psnr_linear_global_{name}_db"] = float(psnr_from_mse(np.mean(mse_l[sel]))) if np.any(sel) else float("nan")
     return out
 
 

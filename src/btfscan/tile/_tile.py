@@ -63,7 +63,8 @@ def feature_stack(
 
     ``images`` is an (N, H, W, 3) array or array-like that can be sliced along N
     (a zarr array, e.g. ``open_imageset(path).images``); it is read in chunks of
-    ``chunk`` images (default: the store's chunk along N), so memory stays at a
+    ``chunk`` images (default: the store's chunk along N, at most about 64 MB of
+    float32 at a time), so memory stays at a
     chunk plus ``3 (components + 1)`` float64 images. Each image is divided by
     its mean over texels and channels; the features are the mean normalised
     image and ``components`` Gaussian random projections of the deviations from
@@ -85,9 +86,9 @@ def feature_stack(
     k = int(components)
     if k < 0:
         raise BtfscanError(f"components must be >= 0, got {components}")
-    if chunk is None:
+    if chunk is None:  # the store's chunk along N, at most ~64 MB of float32 a read
         chunks = getattr(images, "chunks", None)
-        chunk = int(chunks[0]) if chunks else 81
+        chunk = min(int(chunks[0]) if chunks else 81, max(1, (16 << 20) // (h * w * 3)))
     chunk = max(1, int(chunk))
     omega = np.random.default_rng(seed).standard_normal((n, k))
     total = np.zeros((h * w * 3,), np.float64)
@@ -225,11 +226,12 @@ class TilePlan:
 
     origin: tuple[int, int]  # (row, col) of the tile's first texel in the source
     size: tuple[int, int]  # (height, width)
-    period: tuple[float | None, float | None]  # found (rows, cols) period in texels, None: not periodic
+    period: tuple[float | None, float | None]  # (rows, cols) repeat of the tile in texels, None: not periodic
     method: str
     overlap: int
     terms: list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]] = field(repr=False)
     seam_cost: dict[str, float] = field(default_factory=dict)
+    fundamental: tuple[float | None, float | None] = (None, None)  # smallest period found (texels)
 
     @property
     def bounds(self) -> tuple[slice, slice]:
@@ -259,6 +261,7 @@ class TilePlan:
             "origin": [int(self.origin[0]), int(self.origin[1])],
             "size": [int(self.size[0]), int(self.size[1])],
             "period_texels": [None if p is None else round(float(p), 4) for p in self.period],
+            "fundamental_period_texels": [None if p is None else round(float(p), 4) for p in self.fundamental],
             "seam_method": self.method,
             "seam_band": int(self.overlap),
             "seam_cost": {k: float(v) for k, v in self.seam_cost.items()},
@@ -344,17 +347,24 @@ def find_tile(
     _, H, W = f.shape
     forced = _parse_size(size)
     period: tuple[float | None, float | None] = (None, None)
+    fundamental: tuple[float | None, float | None] = (None, None)
     sides: list[int] = []
     if forced is None:
         found = [_period_analysis(f, ax, min_period, max_period, 0.3) for ax in (0, 1)]
-        period = (found[0][0], found[1][0])
+        fundamental = (found[0][0], found[1][0])
+        repeat: list[float | None] = []
         for (p, d, best), extent in zip(found, (H, W)):
             if p is None:  # no repetition within the sample: the largest tile that fits with its band
                 o = overlap if overlap is not None else min(16, max(1, (extent * 4 // 5) // 4))
                 sides.append(extent - o - 1)
+                repeat.append(None)
             else:
                 o = overlap if overlap is not None else int(np.clip(round(p) // 4, 1, 16))
-                sides.append(_tile_side(d, p, best, extent - o - 1))
+                side = _tile_side(d, p, best, extent - o - 1)
+                sides.append(side)
+                # the repeat the tile stands for, refined to a fraction of a texel
+                repeat.append(_refine(d, side) if side + 1 < len(d) else float(side))
+        period = (repeat[0], repeat[1])
 
     th, tw = forced if forced is not None else (sides[0], sides[1])
     o = int(overlap) if overlap is not None else int(np.clip(min(th, tw) // 4, 1, 16))
@@ -395,7 +405,8 @@ def find_tile(
     ii, jj = np.mgrid[0:th, 0:tw]
     if method == "cut":
         terms = [(r0 + ii, c0 + jj, np.ones((th, tw), np.float32))]
-        return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before, "after": before})
+        return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before, "after": before},
+                        fundamental)
 
     if method == "blend":
         a_c = np.clip((np.arange(tw) + 0.5) / o, 0, 1).astype(np.float32)  # weight of the tile's own data
@@ -406,7 +417,7 @@ def find_tile(
                 wgt = (wr[:, None] * wc[None, :]).astype(np.float32)
                 if np.any(wgt > 0):  # texels of weight 0 read the tile's own data (stays in the source)
                     terms.append((r0 + ii + dr * (wgt > 0), c0 + jj + dc * (wgt > 0), wgt))
-        return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before})
+        return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before}, fundamental)
 
     # seam: columns first (rows r0 .. r0 + th + o), then rows on the column-seamed tile
     band_x = e_x[r0:r0 + th + o + 1, c0:c0 + o + 1]  # cost of switching at column p of each row
@@ -423,7 +434,7 @@ def find_tile(
     cols = np.take_along_axis(col1, irow, axis=0)
     after = (float(band_x[np.arange(th), px[:th]].sum()) + float(e2[qy, np.arange(tw)].sum())) / (scale * (th + tw))
     terms = [(rows.astype(np.int64), cols.astype(np.int64), np.ones((th, tw), np.float32))]
-    return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before, "after": after})
+    return TilePlan((r0, c0), (th, tw), period, method, o, terms, {"before": before, "after": after}, fundamental)
 
 
 def match_origin(
