@@ -40,7 +40,8 @@ def run_cli() -> Callable[[list[str]], int]:
 @pytest.fixture(scope="session")
 def processed_capture(tmp_path_factory) -> tuple[Path, Path]:
     """(capture folder, slice set): fabric38 on the virtual gantry, 60 frames a turn at 480×270 (every
-    frame-selection rule applies, quickly) with an 8×8 truth reference, and ``btfscan process`` of it."""
+    frame-selection rule applies, quickly) with an 8×8 truth reference, and ``btfscan process`` of it
+    (with ``--report``, written next to the slice set as ``report/``)."""
     from btfscan.process import ProcessSettings, process_capture
     from btfscan.simulate import GantrySettings, simulate
 
@@ -48,6 +49,7 @@ def processed_capture(tmp_path_factory) -> tuple[Path, Path]:
     cap = root / "cap"
     simulate("fabric38", cap, settings=GantrySettings(seconds_per_slice=4, fps=15, resolution=(480, 270),
                                                       truth_size=8, seed=5, workers=2), progress=False)
-    out = process_capture(cap, root / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4,
-                                                                         plane_fit_size=48), progress=False)
+    # with its HTML report (root / "report"), which the demo's test shows
+    out = process_capture(cap, root / "s.zarr", report=root / "report",
+                          settings=ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48), progress=False)
     return cap, out

@@ -52,14 +52,13 @@ def _decode(src: str) -> Image.Image:
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory, processed_capture):
-    from btfscan.process import ProcessSettings
 
-    # the session's short simulated capture (conftest: fabric38, 60 frames a slice at 480×270, seed 5):
-    # the demo processes it (with its report), tiles, reconstructs, renders and evaluates
-    capture, _ = processed_capture
+    # the session's short simulated capture (conftest: fabric38, 60 frames a slice at 480×270, seed 5)
+    # and its processed slice set and report: the demo tiles, reconstructs, renders and evaluates
+    capture, slices = processed_capture
     settings = DemoSettings(
         seconds_per_slice=4, size=24, render_size=64, seed=5, capture=str(capture),
-        process=ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48),
+        processed=(str(slices), str(slices.parent / "report")),
     )
     out = tmp_path_factory.mktemp("demo") / "demo-output"
     return out, run_demo(out, settings=settings, quiet=True)
@@ -100,8 +99,9 @@ def test_demo_results_against_the_truth(demo):
     assert r["rendering_metrics"]["sparse-additive"]["psnr_db"] > 20
     assert r["tiles"]["reference"]["size"] == [16, 16]  # fabric38's period, 1.2 mm at 0.0747 mm
     assert r["tiles"]["captured"]["size"] == [16, 16]
-    for stage in ("process", "tile", "render", "evaluate"):
+    for stage in ("tile", "render", "evaluate"):  # processing was the fixture's
         assert r["stage_times_s"][stage] > 0
+    assert "process" not in r["stage_times_s"] and "simulate" not in r["stage_times_s"]
     assert r["reconstruction_s_per_texel"] > 0
     assert "theta_v_rms_deg" in r["accuracy"]
     # every path in the summary names the final folder, and the stores are there

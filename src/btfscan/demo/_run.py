@@ -47,7 +47,9 @@ class DemoSettings:
     ``gantry`` and ``process`` override the simulator's and processing's
     settings (``seconds_per_slice`` and ``seed`` are set from this object);
     ``capture`` names a capture folder the simulator wrote before (its
-    ``truth/`` is needed), which the demo then processes instead of simulating.
+    ``truth/`` is needed), which the demo then processes instead of simulating;
+    ``processed`` (with ``capture``) names that capture's slice set and the report
+    ``btfscan process --report`` wrote for it, which the demo then uses as they are.
     """
 
     material: str = "fabric38"
@@ -61,6 +63,7 @@ class DemoSettings:
     gantry: Any = None  # btfscan.simulate.GantrySettings
     process: Any = None  # btfscan.process.ProcessSettings
     capture: str | None = None  # an existing simulated capture folder (with truth/) instead of simulating
+    processed: tuple[str, str] | None = None  # (slice set, processing report) of ``capture``, already made
 
 
 @dataclass
@@ -123,11 +126,17 @@ def run_material(out: Path, settings: DemoSettings, *, quiet: bool = False, pref
     else:
         capture = Path(s.capture)
         clock.say(f"== {prefix}the capture {capture} (simulated before)")
-    captured = out / "captured-slices.zarr"
-    report_dir = out / "process-report"
-    clock.run("process", f"processing the videos -> {captured} (report {report_dir})",
-              lambda: process_capture(capture, captured, report=report_dir, settings=s.process or ProcessSettings(),
-                                      progress=progress))
+    if s.processed is not None:
+        if s.capture is None:
+            raise BtfscanError("demo settings: 'processed' needs the 'capture' it was made from")
+        captured, report_dir = Path(s.processed[0]), Path(s.processed[1])
+        clock.say(f"== {prefix}the slice set {captured} (processed before)")
+    else:
+        captured = out / "captured-slices.zarr"
+        report_dir = out / "process-report"
+        clock.run("process", f"processing the videos -> {captured} (report {report_dir})",
+                  lambda: process_capture(capture, captured, report=report_dir,
+                                          settings=s.process or ProcessSettings(), progress=progress))
     accuracy = clock.run("accuracy", "accuracy against the simulator's truth",
                          lambda: process_accuracy(capture, captured))
 

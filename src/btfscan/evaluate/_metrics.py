@@ -224,7 +224,8 @@ def image_errors(
     ``mse_srgb`` and ``ssim`` on sRGB-encoded ``clip(value × exposure, 0, 1)``,
     ``mse_linear`` on the raw linear values. SSIM equals
     ``skimage.metrics.structural_similarity(x, y, channel_axis=-1, data_range=1)``
-    on the encoded images (NaN when ``ssim=False``).
+    on the encoded images (NaN when ``ssim=False``, and for images narrower than 3 pixels, where no
+    window with a sample variance fits).
 
     >>> a = np.full((2, 8, 8, 3), 0.5, np.float32)
     >>> m_s, m_l, s = image_errors(a, a)
@@ -236,6 +237,7 @@ def image_errors(
     if a.shape != b.shape or a.ndim != 4:
         raise ValueError(f"image stacks must be equal (N, H, W, C), got {a.shape} and {b.shape}")
     win = ssim_window(a.shape[1], a.shape[2])
+    ssim = bool(ssim) and win >= 3  # a 1-pixel window has no sample variance
     if a.dtype == np.float16 and b.dtype == np.float16:
         ua = np.ascontiguousarray(a).view(np.uint16)
         ub = np.ascontiguousarray(b).view(np.uint16)
