@@ -52,6 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from btfscan import __version__
 from btfscan._errors import BtfscanError
+from btfscan.io._store import StoreMetadata
 
 LAYOUT = "factorised-svd"
 #: Orthonormal opponent colour axes (rows): achromatic, red–green, yellow–blue.
@@ -428,7 +429,7 @@ class FactorisedImages:
         return out[..., kch]
 
 
-class FactorisedImageSet:
+class FactorisedImageSet(StoreMetadata):
     """A factorised BTF store opened lazily, with the reading interface of :class:`btfscan.io.ImageSet`."""
 
     def __init__(self, path: Path, group: zarr.Group):
@@ -455,23 +456,9 @@ class FactorisedImageSet:
         return self._cache
 
     shape = property(lambda self: (int(self.directions.shape[0]), int(self.attrs["height"]), int(self.attrs["width"]), 3))
-    n_images = property(lambda self: self.shape[0])
-    height = property(lambda self: self.shape[1])
-    width = property(lambda self: self.shape[2])
-    kind = property(lambda self: str(self.attrs["kind"]))
-    sampling = property(lambda self: str(self.attrs["sampling"]))
     layout = property(lambda self: LAYOUT)
     components = property(lambda self: tuple(int(a.shape[1]) for a in self.abrdf))
     slices = property(lambda self: [])
-
-    @property
-    def pixel_pitch_mm(self) -> float | None:
-        v = self.attrs.get("pixel_pitch_mm")
-        return None if v is None else float(v)
-
-    @property
-    def provenance(self) -> dict[str, Any]:
-        return dict(self.attrs.get("provenance", {}))
 
     @property
     def nbytes(self) -> int:

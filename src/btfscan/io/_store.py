@@ -94,23 +94,11 @@ def write_region(array: zarr.Array, start: Sequence[int], data: NDArray) -> None
         os.replace(tmp, key)
 
 
-class ImageSet:
-    """A lazily opened image set. Use :func:`open_imageset` to get one."""
+class StoreMetadata:
+    """What every opened image set (dense or factorised) derives from ``shape`` and its attributes."""
 
-    def __init__(self, path: Path, group: zarr.Group):
-        self.path = path
-        self._group = group
-        self.attrs: dict[str, Any] = dict(group.attrs)
-        self.images: zarr.Array = group["images"]  # type: ignore[assignment]
-        self.directions: NDArray[np.float64] = np.asarray(group["directions"][...], dtype=np.float64)
-        self.slice_index: NDArray[np.int64] | None = (
-            np.asarray(group["slice_index"][...], dtype=np.int64) if "slice_index" in group else None
-        )
-
-    # --- metadata -----------------------------------------------------------------
-    @property
-    def shape(self) -> tuple[int, int, int, int]:
-        return tuple(self.images.shape)  # type: ignore[return-value]
+    attrs: dict[str, Any]
+    shape: tuple[int, int, int, int]
 
     @property
     def n_images(self) -> int:
@@ -140,6 +128,25 @@ class ImageSet:
     @property
     def provenance(self) -> dict[str, Any]:
         return dict(self.attrs.get("provenance", {}))
+
+
+class ImageSet(StoreMetadata):
+    """A lazily opened image set. Use :func:`open_imageset` to get one."""
+
+    def __init__(self, path: Path, group: zarr.Group):
+        self.path = path
+        self._group = group
+        self.attrs: dict[str, Any] = dict(group.attrs)
+        self.images: zarr.Array = group["images"]  # type: ignore[assignment]
+        self.directions: NDArray[np.float64] = np.asarray(group["directions"][...], dtype=np.float64)
+        self.slice_index: NDArray[np.int64] | None = (
+            np.asarray(group["slice_index"][...], dtype=np.int64) if "slice_index" in group else None
+        )
+
+    # --- metadata -----------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int, int]:  # type: ignore[override]
+        return tuple(self.images.shape)  # type: ignore[return-value]
 
     @property
     def slices(self) -> list[SliceSpec]:
