@@ -331,3 +331,12 @@ def test_cli_render(tmp_path, lambert_store, capsys, run_cli):
     assert run_cli(["render", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "m.png"), "--quiet"]) == 1
     assert run_cli(["evaluate", str(lambert_store), str(lambert_store), "--render", "sphere-point"]) == 0
     assert "FLIP 0.0000" in capsys.readouterr().out
+
+
+def test_environment_array_edited_in_place_renders_anew(lambert_store):
+    env = np.full((16, 32, 3), 0.5, np.float32)
+    scene = Scene(shape="plane", width=9, height=9, light=EnvironmentLight(env, background=False))
+    before = render(lambert_store, scene)[4, 4, 0]
+    env *= 2.0  # same array object, new content: the prefiltered map must not be reused
+    after = render(lambert_store, scene)[4, 4, 0]
+    np.testing.assert_allclose([before, after], [0.5, 1.0], rtol=2e-3)

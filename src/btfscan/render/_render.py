@@ -13,6 +13,8 @@ No shadows or inter-reflections. See ``docs/rendering.md``.
 
 from __future__ import annotations
 
+import hashlib
+
 import json
 import os
 import tomllib
@@ -145,11 +147,18 @@ def _spacing_deg(light_dirs: NDArray) -> float:
 _ENV_CACHE: dict[tuple, NDArray] = {}
 
 
+def _array_digest(a: NDArray) -> tuple:
+    a = np.ascontiguousarray(a)
+    return (a.shape, a.dtype.str, hashlib.blake2b(a.data, digest_size=16).hexdigest())
+
+
 def _env_for_dirs(light: EnvironmentLight, light_dirs: NDArray) -> NDArray:
     """The light's map prefiltered to the cell size of the sampled light directions (θ, φ) rows."""
     base = load_environment(light.map)
     sigma = 0.4 * _spacing_deg(light_dirs)
-    key = (id(light.map) if isinstance(light.map, np.ndarray) else str(light.map), round(sigma, 3), light.rotation_deg)
+    # Arrays are keyed by content: an id() is reused once the array is freed.
+    src_key = _array_digest(base) if isinstance(light.map, np.ndarray) else str(light.map)
+    key = (src_key, round(sigma, 3), light.rotation_deg)
     if key not in _ENV_CACHE:
         _ENV_CACHE.clear() if len(_ENV_CACHE) > 8 else None
         _ENV_CACHE[key] = prefilter(_rotate_map(base, light.rotation_deg), sigma_deg=sigma)
