@@ -8,7 +8,11 @@ STAMP := $(VENV)/.installed
 UBO_VENV := .venv-ubo
 UBO_STAMP := $(UBO_VENV)/.installed
 
-.PHONY: demo test bench fuzz venv ubo-venv clean
+# Browser tests drive Debian's chromium with Playwright (Playwright cannot download its own browser here).
+CHROMIUM := /usr/bin/chromium
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: demo test bench fuzz venv ubo-venv browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,17 +31,23 @@ $(UBO_STAMP):
 
 ubo-venv: $(UBO_STAMP)
 
+$(CHROMIUM):
+	$(SUDO) apt-get update -q
+	DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q chromium
+
+browser: $(CHROMIUM)
+
 demo: $(STAMP)
 	$(VENV)/bin/btfscan demo --out demo-output --force
 
-test: $(STAMP) $(UBO_STAMP)
+test: $(STAMP) $(UBO_STAMP) $(CHROMIUM)
 	$(PY) -m pytest -n 2 --dist loadgroup tests src/btfscan
 
 # every reader fuzzed (10^5 cases in all) and SIGKILL of the writing commands (tests/fuzz.py); prints the counts
 fuzz: $(STAMP)
 	$(PY) -m tests.fuzz --cases 100000 --kills 10 --json fuzz-results.json
 
-bench: $(STAMP) $(UBO_STAMP)
+bench: $(STAMP) $(UBO_STAMP) $(CHROMIUM)
 	$(PY) -m benchmarks.run --out bench-results
 
 clean:

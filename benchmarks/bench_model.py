@@ -1,6 +1,8 @@
 """The ``model`` reconstruction method: speed, memory and quality.
 
-* speed: fit + reconstruct a 300×300 crop (goal: ≤ 60 s on the 2-core machine),
+* speed: fit + reconstruct a 300×300 crop (goal: ≤ 8 s on the 2-core machine, must reach ≤ 15 s;
+  a per-texel fit is arithmetic, so the row has no measured limit: it reports the CPU milliseconds
+  per texel beside the time, which a loaded machine inflates less than the wall time),
   in memory block by block (64×64, outputs discarded: the method's own cost) and
   store to store through ``btfscan.reconstruct.reconstruct`` (includes writing the
   6561-image float16 BTF), each in a fresh subprocess that polls its peak RSS.
@@ -144,7 +146,16 @@ def run(out_dir: pathlib.Path) -> dict:
     store = _child("store", src, dst)
     store["texels_per_s"] = texels / store["seconds"]
     result["store_300"] = store
-    result["target_60s_met"] = bool(arr["seconds"] <= 60.0)
+    arr["cpu_ms_per_texel"] = round(1000.0 * arr["cpu_seconds"] / texels, 4)
+    store["cpu_ms_per_texel"] = round(1000.0 * store["cpu_seconds"] / texels, 4)
+    from benchmarks.limits import Measurement, row
+
+    result["rows"] = [row(f"reconstruct --method model {SIZE}² fit + reconstruct in memory",
+                          work=Measurement(arr["seconds"], arr["cpu_seconds"], arr["peak_rss_mb"],
+                                           {"cpu_ms_per_texel": arr["cpu_ms_per_texel"],
+                                            "fit_seconds": round(arr["fit_seconds"], 3)}),
+                          goal_s=8.0, must_s=15.0,
+                          note=f"no limit (per-texel arithmetic): {arr['cpu_ms_per_texel']:.3f} CPU-ms per texel")]
     import shutil
 
     shutil.rmtree(dst, ignore_errors=True)

@@ -1,4 +1,8 @@
-"""Reconstruction speed and memory (goals: 128² tile ≤ 2 s, 300² crop ≤ 15 s and ≤ 2 GB).
+"""Reconstruction speed and memory (goals: 128² tile ≤ 2 s, 300² crop ≤ 15 s and ≤ 2 GB), each
+beside its limit measured in the same run (``benchmarks/limits.py``): the in-memory 128² case
+beside one memory write of its float32 output (the sparse product is memory-bound), the store
+to store cases beside a plain write (``np.tofile`` + ``fsync``) of the same number of bytes to the
+same disk.
 
 Synthetic slice stores (Lambert + a Phong lobe with a per-texel random albedo
 and gloss) keep this independent of the materials' speed. Each store-to-store
@@ -19,6 +23,8 @@ import time
 import numpy as np
 
 PAPER_TEXELS_PER_S = 5.0
+#: sizes run (``BTFSCAN_BENCH_RECONSTRUCT_SIZES=128`` for a quick run; the goals need both)
+SIZES = tuple(int(v) for v in os.environ.get("BTFSCAN_BENCH_RECONSTRUCT_SIZES", "128,300").split(","))
 
 
 def synthetic_slices(path: pathlib.Path, n: int, *, seed: int = 0) -> pathlib.Path:
@@ -92,6 +98,18 @@ def _array_case(src: pathlib.Path, method: str, repeat: int = 2) -> dict:
     return {"prepare_s": t_prep, "apply_s": best, "apply_cpu_s": cpu, "seconds": t_prep + best}
 
 
+def _memory_write(nbytes: int):
+    """One write of ``nbytes`` of fresh memory (page faults included): the output of an in-memory case."""
+    from benchmarks.limits import measure
+
+    def touch():
+        a = np.empty(nbytes // 4, dtype=np.float32)
+        a.fill(1.0)
+        return a.size
+
+    return measure(touch, repeat=2)[1]
+
+
 def run(out_dir: pathlib.Path) -> dict:
     """Times reconstruct_array (128², additive and multiplicative) and reconstruct() store to store
     (128² and 300², additive, float16 output, block 64); writes bench_reconstruct.json."""
@@ -100,15 +118,28 @@ def run(out_dir: pathlib.Path) -> dict:
 
     results: dict = {"paper_texels_per_s": PAPER_TEXELS_PER_S, "cpu_count": os.cpu_count(),
                      "load_average_at_start": list(os.getloadavg()), "cases": {}}
+    from benchmarks.limits import Measurement, plain_write, row
+
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
         tmp = pathlib.Path(tmp)
-        for n in (128, 300):
+        for n in SIZES:
             src = synthetic_slices(tmp / f"slices{n}.zarr", n)
             cases = {}
+            out_bytes = 6561 * n * n * 3
             if n == 128:
                 cases["array_additive"] = _array_case(src, "additive", repeat=2)
                 cases["array_multiplicative"] = _array_case(src, "multiplicative", repeat=1)
+                lim = _memory_write(out_bytes * 4)
+                rows.append(row("reconstruct (linear) 128² in memory", work=Measurement(
+                    cases["array_additive"]["seconds"], cases["array_additive"]["apply_cpu_s"]), limit=lim,
+                    limit_name=f"memory write {out_bytes * 4 / 1e9:.2f} GB", goal_s=0.3, must_s=0.5))
+            lim = plain_write(out_bytes * 2, tmp)
             cases["store_additive"] = _store_case(src, tmp / f"btf{n}.zarr", "additive", 64)
+            c = cases["store_additive"]
+            rows.append(row(f"reconstruct (linear) {n}² store to store", work=Measurement(
+                c["seconds"], c["cpu_seconds"], c["peak_rss_mb"]), limit=lim,
+                limit_name=f"plain write {out_bytes * 2 / 1e9:.2f} GB", goal_ratio=1.2, must_ratio=1.5))
             for name, c in cases.items():
                 cpu = c.get("cpu_seconds", c.get("apply_cpu_s"))
                 # the machine is shared: CPU seconds over the cores is the wall time it would take idle
@@ -121,17 +152,13 @@ def run(out_dir: pathlib.Path) -> dict:
 
             shutil.rmtree(tmp / f"btf{n}.zarr", ignore_errors=True)
     r = results["cases"]
-    results["goals_idle_estimate"] = {
-        "128x128_store_le_2s": r["128x128_store_additive"]["idle_estimate_s"] <= 2.0,
-        "128x128_array_le_2s": r["128x128_array_additive"]["idle_estimate_s"] <= 2.0,
-        "300x300_store_le_15s": r["300x300_store_additive"]["idle_estimate_s"] <= 15.0,
-    }
-    results["goals"] = {
-        "128x128_store_le_2s": r["128x128_store_additive"]["seconds"] <= 2.0,
-        "128x128_array_le_2s": r["128x128_array_additive"]["seconds"] <= 2.0,
-        "300x300_store_le_15s": r["300x300_store_additive"]["seconds"] <= 15.0,
-        "300x300_peak_rss_le_2GB": r["300x300_store_additive"]["peak_rss_mb"] <= 2048.0,
-    }
+    results["rows"] = rows
+    goals = {"128x128_store_le_2s": ("128x128_store_additive", 2.0), "128x128_array_le_2s": ("128x128_array_additive", 2.0),
+             "300x300_store_le_15s": ("300x300_store_additive", 15.0)}
+    results["goals_idle_estimate"] = {k: r[c]["idle_estimate_s"] <= v for k, (c, v) in goals.items() if c in r}
+    results["goals"] = {k: r[c]["seconds"] <= v for k, (c, v) in goals.items() if c in r}
+    if "300x300_store_additive" in r:
+        results["goals"]["300x300_peak_rss_le_2GB"] = r["300x300_store_additive"]["peak_rss_mb"] <= 2048.0
     (out_dir / "bench_reconstruct.json").write_text(json.dumps(results, indent=2))
     return results
 

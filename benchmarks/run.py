@@ -3,6 +3,11 @@
 Each benchmark module has ``run(out_dir: Path) -> dict``; its result is written to
 ``<out>/<name>.json`` and all of them to ``<out>/summary.json``. Run one with
 ``python -m benchmarks.run --only reconstruct``.
+
+A benchmark that measures a row of work beside its limit (``benchmarks/limits.py``: ``row``,
+``plain_write``, ``decode_videos``, ``encode_frames``, ``interpreter_start``) returns them as
+``result["rows"]``; all rows go into ``summary.json`` (``"rows"``) and are printed as one table
+(work, limit, ratio, peak memory, goal and "must reach", pass/fail) at the end.
 """
 
 from __future__ import annotations
@@ -44,7 +49,17 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / f"{name}.json").write_text(json.dumps(result, indent=2, default=float))
         summary["results"][name] = result
         print(json.dumps(result, indent=2, default=float), flush=True)
+    rows = [dict(r, benchmark=name) for name, res in summary["results"].items() for r in res.get("rows", [])]
+    summary["rows"] = rows
+    summary["load_average_at_end"] = [round(v, 2) for v in __import__("os").getloadavg()]
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if rows:
+        from benchmarks.limits import format_rows
+
+        print(format_rows(rows))
+        missed = [r["name"] for r in rows if r.get("must_met") is False]
+        if missed:
+            print(f"must reach missed: {missed}")
     print(f"results in {args.out}/summary.json" + (f"; FAILED: {failed}" if failed else ""))
     return 1 if failed else 0
 

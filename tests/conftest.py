@@ -53,3 +53,31 @@ def processed_capture(tmp_path_factory) -> tuple[Path, Path]:
     out = process_capture(cap, root / "s.zarr", report=root / "report",
                           settings=ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48), progress=False)
     return cap, out
+
+
+#: Debian's chromium (installed by ``make browser``); Playwright drives it, it cannot download its own.
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--no-first-run", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--disable-quic", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+]
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """A headless chromium (WebGL2 through SwiftShader) shared by the session's browser tests."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+@pytest.fixture
+def page(chromium):
+    """A fresh browser page (its own context: no shared cookies or storage between tests)."""
+    context = chromium.new_context(viewport={"width": 1024, "height": 768})
+    pg = context.new_page()
+    yield pg
+    context.close()

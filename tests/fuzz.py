@@ -9,7 +9,8 @@ exception is a crash and a case over 5 s is a slow case.
 
 ``python -m tests.fuzz --cases 100000`` (``make fuzz``) runs the targets with that many cases in
 all and prints per reader the cases, crashes and slow cases, then the kill tests
-(``--kills 10`` per command); ``tests/test_fuzz.py`` runs a short profile in ``make test``.
+(``--kills 10`` per command; a kill counts only when it lands while the command runs, runs that end
+first are retried); ``tests/test_fuzz.py`` runs a short profile in ``make test``.
 """
 
 from __future__ import annotations
@@ -155,6 +156,38 @@ def tiny_video(path: Path, *, n: int = 6, w: int = 64, h: int = 48, fps: int = 1
     return path
 
 
+def damage_frame(src: Path, dst: Path, frame: int) -> Path:
+    """A copy of the M-JPEG video ``src`` at ``dst`` whose frame ``frame`` is cut short by an
+    end-of-image marker in the middle of its data (as a dropped transfer leaves it): a frame the
+    decoder conceals silently (the rest of the image made up) unless asked to detect errors."""
+    import av
+
+    with av.open(str(src)) as c:
+        packets = [(p.pos, p.size) for p in c.demux(c.streams.video[0]) if p.size]
+    pos, size = packets[frame]
+    blob = bytearray(src.read_bytes())
+    blob[pos + size // 2: pos + size // 2 + 2] = b"\xff\xd9"
+    dst.write_bytes(bytes(blob))
+    return dst
+
+
+def png_bomb(path: Path, side: int = 9000, *, rows: int = 1) -> Path:
+    """An 8-bit RGB PNG whose header says side × side pixels, with the first ``rows`` rows of data
+    (all of them: a valid image of a few hundred kB that decodes to side²·3 bytes)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    z = zlib.compressobj(1)
+    row = bytes(1 + 3 * side)
+    idat = b"".join(z.compress(row) for _ in range(rows)) + z.flush()
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    return path
+
+
 class Templates:
     """Valid small inputs of every reader, built lazily in ``root``."""
 
@@ -291,10 +324,13 @@ class Templates:
 
 
 # --------------------------------------------------------------------------------------------
-# targets: each runs one reader on one drawn mutation in the empty folder ``work``
+# targets: each writes one drawn mutation into the empty folder ``work`` and returns the reading
+# step (timed on its own, and run again on the same input when it is slow)
+
+Reader = Callable[[], object]
 
 
-def _target_utia_brdf(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_utia_brdf(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import read_utia_brdf
 
     p = work / "x.brdf"
@@ -303,46 +339,62 @@ def _target_utia_brdf(T: Templates, data: st.DataObject, work: Path) -> None:
         p.write_bytes(mutate_bytes(data, T.brdf()))
     elif kind == "folder":
         p.mkdir()
-    b = read_utia_brdf(p)
-    b.evaluate(30.0, 0.0, 30.0, 180.0)
+    return lambda: read_utia_brdf(p).evaluate(30.0, 0.0, 30.0, 180.0)
 
 
-def _target_rig(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_rig(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import load_rig
 
     tree, text = T.rig()
     p = work / "rig.toml"
     write_toml_or_bytes(data, p, tree, text)
-    rig = load_rig(p)
-    rig.slice_specs()
-    [rig.canonical_index(e) for e in rig.slices]
+
+    def read():
+        rig = load_rig(p)
+        rig.slice_specs()
+        [rig.canonical_index(e) for e in rig.slices]
+
+    return read
 
 
-def _target_chart(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_chart(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import Chart, load_chart
 
     tree, text = T.chart()
     p = work / "chart.toml"
     write_toml_or_bytes(data, p, tree, text)
-    load_chart(p).patch_centers_mm(Chart())
+    return lambda: load_chart(p).patch_centers_mm(Chart())
 
 
-def _target_video(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_video(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.process import decode_frames, scan_video, video_info
 
     p = work / "v.avi"
     blob = T.video()
-    if data.draw(st.booleans(), label="middle"):  # a corrupt frame in the middle: overwrite bytes there
+    frames: list[int] = []
+    if data.draw(st.integers(0, 3), label="damaged frames") == 0:  # frames cut short, the rest intact
+        frames = data.draw(st.lists(st.integers(0, 5), min_size=1, max_size=4, unique=True), label="frames")
+        p.write_bytes(blob)
+        for k in frames:
+            damage_frame(p, p, k)
+        blob = p.read_bytes()
+    elif data.draw(st.booleans(), label="middle"):  # a corrupt frame in the middle: overwrite bytes there
         at = data.draw(st.integers(len(blob) // 3, 2 * len(blob) // 3), label="at")
         junk = data.draw(st.binary(min_size=1, max_size=256), label="junk")
         blob = blob[:at] + junk + blob[at + len(junk):]
     else:
         blob = mutate_bytes(data, blob)
     p.write_bytes(blob)
-    info = video_info(p)
-    scan = scan_video(p, progress=False)
-    decode_frames(p, np.arange(len(scan.brightness)), progress=False)
-    assert info.width > 0
+
+    def read():
+        info = video_info(p)
+        scan = scan_video(p, progress=False)
+        decode_frames(p, np.arange(len(scan.brightness)), progress=False)
+        assert info.width > 0
+        if frames:  # every damaged frame found (more than half damaged is an error instead)
+            assert sorted(scan.corrupt.tolist()) == sorted(frames), (scan.corrupt, frames)
+
+    return read
 
 
 def _edit_store(data: st.DataObject, store: Path) -> None:
@@ -400,55 +452,61 @@ def _read_store(p: Path) -> None:
     ds.index_of(*ds.directions[0]) if len(ds.directions) else None
 
 
-def _target_store(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_store(T: Templates, data: st.DataObject, work: Path) -> Reader:
     p = work / "s.zarr"
     shutil.copytree(T.store(), p)
     _edit_store(data, p)
-    _read_store(p)
+    return lambda: _read_store(p)
 
 
-def _target_factorised(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_factorised(T: Templates, data: st.DataObject, work: Path) -> Reader:
     p = work / "f.zarr"
     shutil.copytree(T.factorised(), p)
     _edit_store(data, p)
-    _read_store(p)
+    return lambda: _read_store(p)
 
 
-def _target_ubo2014(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_ubo2014(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import read_ubo2014
 
     blobs = T.ubo()
     variant = data.draw(st.sampled_from(sorted(blobs)), label="variant")
     p = work / "x.btf"
     p.write_bytes(mutate_bytes(data, blobs[variant]))
-    b = read_ubo2014(p)
-    b.images(slice(0, b.n_images))
+
+    def read():
+        b = read_ubo2014(p)
+        b.images(slice(0, b.n_images))
+
+    return read
 
 
-def _target_ubo2014_import(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_ubo2014_import(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import import_ubo2014, open_imageset
 
     blobs = T.ubo()
     p = work / "x.btf"
     p.write_bytes(mutate_bytes(data, blobs[data.draw(st.sampled_from(sorted(blobs)), label="variant")]))
-    out = import_ubo2014(p, work / "o.zarr", progress=False)
-    open_imageset(out).image(0)
+    return lambda: open_imageset(import_ubo2014(p, work / "o.zarr", progress=False)).image(0)
 
 
-def _target_utia_folder(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_utia_folder(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.io import import_utia, open_imageset
 
     src = work / "utia"
     shutil.copytree(T.utia_folder(), src)
     files = sorted(p for p in src.rglob("*") if p.is_file())
     for _ in range(data.draw(st.integers(1, 3), label="edits")):
-        op = data.draw(st.sampled_from(["corrupt", "delete", "rename", "folder", "sidecar", "extra"]), label="op")
+        op = data.draw(st.sampled_from(["corrupt", "delete", "rename", "folder", "sidecar", "extra", "huge"]),
+                       label="op")
         files = sorted(p for p in src.rglob("*") if p.is_file())
         if not files:
             break
         f = data.draw(st.sampled_from(files), label="file")
         if op == "corrupt":
             f.write_bytes(mutate_bytes(data, f.read_bytes()))
+        elif op == "huge":  # a PNG whose header declares a huge image (a damaged size, a decompression bomb)
+            png_bomb(f, data.draw(st.sampled_from([5000, 9000, 70000]), label="side"))
         elif op == "delete":
             f.unlink()
         elif op == "rename":
@@ -472,11 +530,10 @@ def _target_utia_folder(T: Templates, data: st.DataObject, work: Path) -> None:
                     side[0].write_bytes(mutate_bytes(data, side[0].read_bytes()))
         else:
             (f.parent / "tl030_pl000_tv000_pv000.png").write_bytes(data.draw(st.binary(max_size=64), label="png"))
-    out = import_utia(src, work / "o.zarr", progress=False, workers=1)
-    open_imageset(out).image(0)
+    return lambda: open_imageset(import_utia(src, work / "o.zarr", progress=False, workers=1)).image(0)
 
 
-def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
+def _target_capture(T: Templates, data: st.DataObject, work: Path) -> Reader:
     from btfscan.process import calibration_frames, load_inputs
 
     cap = work / "cap"
@@ -486,8 +543,9 @@ def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
         f = cap / data.draw(st.sampled_from(files), label="file")
         op = data.draw(st.sampled_from(["corrupt", "delete", "folder", "empty", "swap-chart", "rig-field"]),
                        label="op")
-        if not f.is_file() or (op in ("swap-chart", "rig-field") and not (cap / "rig.toml").is_file()):
-            continue  # an earlier edit removed what this one edits
+        if not f.is_file() or (op in ("swap-chart", "rig-field") and not (cap / "rig.toml").is_file()) or (
+                op == "swap-chart" and (cap / "targets" / "chart.toml").is_dir()):
+            continue  # an earlier edit removed (or replaced by a folder) what this one edits
         if op == "corrupt":
             f.write_bytes(mutate_bytes(data, f.read_bytes()))
         elif op == "delete":
@@ -504,8 +562,7 @@ def _target_capture(T: Templates, data: st.DataObject, work: Path) -> None:
             tree = dict(tree)
             tree["camera"] = dict(tree["camera"], resolution=[64, 48], fps=10.0)
             write_toml_or_bytes(data, cap / "rig.toml", tree, tomli_w.dumps(tree).encode())
-    inputs = load_inputs(cap)
-    list(calibration_frames(inputs.capture))
+    return lambda: list(calibration_frames(load_inputs(cap).capture))
 
 
 TARGETS: dict[str, Callable[[Templates, st.DataObject, Path], None]] = {
@@ -539,13 +596,42 @@ class FuzzResult:
     cases: int = 0
     rejected: int = 0  # BtfscanError: a named refusal
     accepted: int = 0
-    slow: int = 0
+    slow: int = 0  # reading took over SLOW_S, and again when rerun on the same input
+    stalls: int = 0  # over SLOW_S once, under it when rerun on the same input (the machine, not the reader)
     crashes: list[str] = field(default_factory=list)
+    slowest: list[tuple[float, float, float, str]] = field(default_factory=list)  # (s, CPU s, rerun s, kept input)
+    max_read_s: float = 0.0
     seconds: float = 0.0
 
 
-def run_target(name: str, cases: int, *, templates: Templates, seed: int | None = None) -> FuzzResult:
-    """Run ``cases`` hypothesis cases of target ``name``; every case's outcome is counted (no shrinking)."""
+def _read_once(read: Reader) -> tuple[str, str | None, float, float]:
+    """Run one reading step: (outcome, crash description, seconds, CPU seconds of the process)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        read()
+        outcome, crash = "accepted", None
+    except BtfscanError:
+        outcome, crash = "rejected", None
+    except Exception as exc:  # a crash: anything but a named refusal
+        tb = traceback.extract_tb(exc.__traceback__)[-1]
+        outcome = "crash"
+        crash = f"{type(exc).__name__}: {str(exc)[:160]} at {Path(tb.filename).name}:{tb.lineno}"
+    return outcome, crash, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _clear_outputs(work: Path) -> None:
+    """Remove what a reading step wrote (the importers' ``o.zarr``), so that it can run again."""
+    for p in (work / "o.zarr", work / "o.zarr.partial"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def run_target(name: str, cases: int, *, templates: Templates, seed: int | None = None,
+               keep: Path | None = None) -> FuzzResult:
+    """Run ``cases`` hypothesis cases of target ``name``; every case's outcome is counted (no shrinking).
+
+    Only the reading step is timed. A case over ``SLOW_S`` is read again on the same input: slow
+    when the rerun is over ``SLOW_S`` too, a stall of the machine otherwise (both are counted, and
+    the input of each is kept under ``keep`` when given)."""
     import btfscan.process  # noqa: F401  (imports outside the timed cases)
 
     fn = TARGETS[name]
@@ -559,19 +645,28 @@ def run_target(name: str, cases: int, *, templates: Templates, seed: int | None 
     @given(st.data())
     def case(data):
         work = Path(tempfile.mkdtemp(dir=base))
-        t0 = time.perf_counter()
         try:
-            fn(templates, data, work)
-            res.accepted += 1
-        except BtfscanError:
-            res.rejected += 1
-        except Exception as exc:  # a crash: anything but a named refusal
-            tb = traceback.extract_tb(exc.__traceback__)[-1]
-            res.crashes.append(f"{type(exc).__name__}: {str(exc)[:160]} at {Path(tb.filename).name}:{tb.lineno}")
+            with np.errstate(all="ignore"):  # the mutations themselves (e.g. 1e30 into a float16 array)
+                read = fn(templates, data, work)
+            outcome, crash, secs, cpu = _read_once(read)
+            if secs > SLOW_S:
+                _clear_outputs(work)
+                kept = ""
+                if keep is not None:
+                    kept = str(keep / f"{name}-{res.cases:06d}")
+                    shutil.copytree(work, kept, dirs_exist_ok=True)
+                again = _read_once(read)[2]
+                res.slow += again > SLOW_S
+                res.stalls += again <= SLOW_S
+                res.slowest.append((round(secs, 2), round(cpu, 2), round(again, 2), kept))
+            res.max_read_s = max(res.max_read_s, secs)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         # hypothesis's own control flow (a draw past the end of its buffer) skips the lines below
-        res.slow += time.perf_counter() - t0 > SLOW_S
+        if outcome == "crash":
+            res.crashes.append(crash)
+        else:
+            setattr(res, outcome, getattr(res, outcome) + 1)
         res.cases += 1
 
     t0 = time.perf_counter()
@@ -592,11 +687,14 @@ def run_target(name: str, cases: int, *, templates: Templates, seed: int | None 
 @dataclass
 class KillResult:
     command: str
-    kills: int = 0
-    finished_before_kill: int = 0
+    kills: int = 0  # SIGKILLs that landed while the command ran
+    kills_while_writing: int = 0  # ... of which with the output's .partial (or stage cache) already there
+    finished_before_kill: int = 0  # runs that ended before their kill moment (retried, not counted)
     complete_after_kill: int = 0  # an output at the name after a kill (must equal the clean run's)
     complete_but_different: int = 0
     rerun_failures: int = 0
+    clean_s: float = 0.0  # the clean run's seconds
+    shortest_run_s: float = 0.0  # the shortest run seen (the kill moments are drawn within it)
     notes: list[str] = field(default_factory=list)
 
 
@@ -681,9 +779,21 @@ def kill_setups(root: Path) -> dict[str, tuple[list[str], Path, float]]:
     }
 
 
+def _remove(p: Path) -> None:
+    if p.is_dir():
+        shutil.rmtree(p)
+    elif p.exists():
+        p.unlink()
+
+
 def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed: int = 0,
               log=print) -> list[KillResult]:
-    """SIGKILL each command at random moments ``kills`` times; check the output name and a rerun."""
+    """SIGKILL each command at random moments ``kills`` times; check the output name and a rerun.
+
+    The kill moment is drawn uniformly within the shortest run seen so far (the clean run's time at
+    first; a run that ends before its kill moment shortens it and is retried), so every counted kill
+    lands while the command runs. ``process`` starts half of its killed runs without a stage cache
+    and half from the one the previous run left (its rerun resumes from it)."""
     rng = np.random.default_rng(seed)
     setups = kill_setups(root)
     commands = commands or [c for c in setups if c != "simulate-for-process"]
@@ -694,30 +804,48 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
     for cmd in commands:
         argv, out, _ = setups[cmd]
         clean = out.with_name(out.stem + "-clean" + out.suffix)
+        partial = Path(str(out) + ".partial")
+        work = Path(str(out) + ".work")  # process's stage cache
         t0 = time.perf_counter()
         if not clean.exists():
             subprocess.run(_btfscan(*argv, "--out", str(clean)), check=True, stdout=subprocess.DEVNULL)
-        duration = time.perf_counter() - t0
-        r = KillResult(cmd)
+        r = KillResult(cmd, clean_s=round(time.perf_counter() - t0, 2))
+        shortest = {True: r.clean_s, False: r.clean_s}  # per "starts without a stage cache"
         k = -1
-        while r.kills < kills and k < 3 * kills:  # runs that finish before their kill do not count
+        while r.kills < kills and k < 6 * kills:
             k += 1
-            for p in (out, Path(str(out) + ".partial")):
-                if p.is_dir():
-                    shutil.rmtree(p)
-                elif p.exists():
-                    p.unlink()
-            # (process keeps its stage cache in OUT.work/, left in place: its reruns resume from it)
-            delay = float(rng.uniform(0.05, 0.9) * duration)
+            _remove(out)
+            _remove(partial)
+            fresh = cmd != "process" or bool(rng.integers(2)) or not work.exists()
+            if cmd == "process" and fresh:
+                _remove(work)
+            # half the kills at a moment of the whole run, half while the output is being written
+            writing_mode = bool(k % 2)
+            t_start = time.perf_counter()
             proc = subprocess.Popen(_btfscan(*argv, "--out", str(out)), stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL, start_new_session=True)
+            marker = work if cmd == "process" else partial
+            delay = float(rng.uniform(0.02, 0.95) * shortest[fresh])
+            if writing_mode:  # wait for the .partial (process: its stage cache), then kill within the rest
+                while not marker.exists() and proc.poll() is None:
+                    time.sleep(0.005)
+                t_mark = time.perf_counter() - t_start
+                delay = t_mark + float(rng.uniform(0.0, 0.95) * max(shortest[fresh] - t_mark, 0.0))
             try:
-                proc.wait(timeout=delay)
+                proc.wait(timeout=max(delay - (time.perf_counter() - t_start), 0.0))
+                ran = time.perf_counter() - t_start
+                shortest[fresh] = min(shortest[fresh], ran)
                 r.finished_before_kill += 1
+                if proc.returncode != 0 or not same_output(out, clean):
+                    r.rerun_failures += 1
+                    r.notes.append(f"run {k} (not killed, {ran:.2f}s): exit {proc.returncode} or differs from clean")
+                continue
             except subprocess.TimeoutExpired:
+                writing = marker.exists()
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
                 r.kills += 1
+                r.kills_while_writing += writing
             if _looks_complete(out):
                 r.complete_after_kill += 1
                 try:
@@ -733,10 +861,12 @@ def run_kills(kills: int, *, root: Path, commands: list[str] | None = None, seed
                 r.rerun_failures += 1
                 r.notes.append(f"rerun after kill {k} at {delay:.2f}s: exit {rerun.returncode} "
                                f"{rerun.stderr.strip()[-200:]}")
+        r.shortest_run_s = round(min(shortest.values()), 2)
         results.append(r)
-        log(f"kill {cmd:12s} kills {r.kills:3d}  finished-first {r.finished_before_kill:3d}  "
-            f"complete-after-kill {r.complete_after_kill:3d}  complete-but-different {r.complete_but_different:3d}  "
-            f"rerun-failures {r.rerun_failures:3d}")
+        log(f"kill {cmd:12s} kills {r.kills:3d} (while writing {r.kills_while_writing:3d})  "
+            f"finished-first {r.finished_before_kill:3d} (retried)  complete-after-kill {r.complete_after_kill:3d}  "
+            f"complete-but-different {r.complete_but_different:3d}  rerun-failures {r.rerun_failures:3d}  "
+            f"(clean {r.clean_s:.1f} s, shortest {r.shortest_run_s:.1f} s)")
         for n in r.notes[:5]:
             log(f"    {n}")
     return results
@@ -754,6 +884,7 @@ def main(argv: list[str] | None = None) -> int:
                     choices=("reconstruct", "export", "import", "simulate", "process"))
     ap.add_argument("--seed", type=int, default=None, help="hypothesis seed (default: derandomized)")
     ap.add_argument("--json", default=None, help="write the counts here")
+    ap.add_argument("--keep", default=None, help="keep the input of every case over 5 s in this folder")
     a = ap.parse_args(argv)
     names = a.targets if a.targets is not None else list(TARGETS)
     total_w = sum(WEIGHTS[n] for n in names) or 1.0
@@ -763,27 +894,39 @@ def main(argv: list[str] | None = None) -> int:
         T = Templates(Path(tmp))
         for n in names:
             k = max(1, math.ceil(a.cases * WEIGHTS[n] / total_w))
-            r = run_target(n, k, templates=T, seed=a.seed)
+            keep = Path(a.keep) if a.keep else None
+            if keep is not None:
+                keep.mkdir(parents=True, exist_ok=True)
+            r = run_target(n, k, templates=T, seed=a.seed, keep=keep)
             uniq = sorted(set(r.crashes))
             print(f"fuzz {n:20s} cases {r.cases:7d}  rejected {r.rejected:7d}  accepted {r.accepted:6d}  "
-                  f"crashes {len(r.crashes):5d}  slow {r.slow:3d}  ({r.seconds:.0f} s)", flush=True)
+                  f"crashes {len(r.crashes):5d}  slow {r.slow:3d}  stalls {r.stalls:3d}  "
+                  f"(slowest read {r.max_read_s:.2f} s; {r.seconds:.0f} s)", flush=True)
             for c in uniq[:8]:
                 print(f"    {c}")
+            for first, cpu, again, kept in r.slowest[:8]:
+                print(f"    over {SLOW_S:.0f} s: {first:.2f} s ({cpu:.2f} CPU-s), rerun {again:.2f} s {kept}")
             failed += len(r.crashes) + r.slow
             report["fuzz"].append({"target": n, "cases": r.cases, "rejected": r.rejected, "accepted": r.accepted,
-                                   "crashes": len(r.crashes), "slow": r.slow, "seconds": round(r.seconds, 1),
-                                   "crash_kinds": uniq[:20]})
+                                   "crashes": len(r.crashes), "slow": r.slow, "stalls": r.stalls,
+                                   "slowest": r.slowest[:20], "max_read_s": round(r.max_read_s, 3),
+                                   "seconds": round(r.seconds, 1), "crash_kinds": uniq[:20]})
         total = sum(x["cases"] for x in report["fuzz"])
         print(f"fuzz total cases {total}, crashes {sum(x['crashes'] for x in report['fuzz'])}, "
-              f"slow {sum(x['slow'] for x in report['fuzz'])}", flush=True)
+              f"slow {sum(x['slow'] for x in report['fuzz'])} (over {SLOW_S:.0f} s twice on the same input), "
+              f"stalls {sum(x['stalls'] for x in report['fuzz'])} (over {SLOW_S:.0f} s once, not on the rerun)",
+              flush=True)
         if a.kills > 0:
             res = run_kills(a.kills, root=Path(tmp) / "kills", commands=a.kill_commands,
                             log=lambda s: print(s, flush=True))
             for r in res:
                 failed += r.complete_but_different + r.rerun_failures
                 report["kills"].append({k: v for k, v in r.__dict__.items()})
-            print(f"kill total kills {sum(r.kills for r in res)}, complete-but-different "
-                  f"{sum(r.complete_but_different for r in res)}, rerun failures {sum(r.rerun_failures for r in res)}")
+            print(f"kill total kills {sum(r.kills for r in res)} (while writing "
+                  f"{sum(r.kills_while_writing for r in res)}; {sum(r.finished_before_kill for r in res)} runs "
+                  f"finished before their kill, retried), complete-after-kill {sum(r.complete_after_kill for r in res)}, "
+                  f"complete-but-different {sum(r.complete_but_different for r in res)}, "
+                  f"rerun failures {sum(r.rerun_failures for r in res)}")
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=1))
     return 1 if failed else 0

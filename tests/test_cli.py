@@ -139,3 +139,18 @@ def test_sigint_exits_130_and_leaves_no_output(tmp_path):
     assert p.wait(timeout=120) == 130
     assert "interrupted" in err and "Traceback" not in err
     assert not out.exists() and p.stdout.read() == ""
+
+
+def _helps(parser: argparse.ArgumentParser) -> dict[str, str]:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest: a.help for a in sub._choices_actions}
+
+
+def test_quick_start_parser_lists_the_commands_their_modules_register():
+    """``btfscan --help`` lists each command without importing its module: the same names and help
+    texts as the modules register, and a command's own parser is the real one."""
+    full = _helps(build_parser())
+    assert _helps(build_parser(None, lazy=True)) == full
+    lazy = build_parser("reconstruct", lazy=True)
+    sub = next(a for a in lazy._actions if isinstance(a, argparse._SubParsersAction))
+    assert "--method" in _options(sub.choices["reconstruct"]) and _options(sub.choices["tile"]) == set()

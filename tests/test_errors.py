@@ -171,6 +171,10 @@ def _case_method_unknown(T, tmp):
     return ["reconstruct", str(_store(T, tmp)), "--out", str(tmp / "b.zarr"), "--method", "magic"], "magic"
 
 
+def _case_simulate_codec_container(T, tmp):
+    return ["simulate", "fabric38", "--out", str(tmp / "c"), "--codec", "mjpeg", "--container", "mts"], "--container mts"
+
+
 def _case_utia_missing(T, tmp):
     return ["import", str(tmp / "nothing"), "--out", str(tmp / "o.zarr")], "nothing"
 
@@ -217,6 +221,27 @@ def _case_utia_sidecar(T, tmp):
     return ["import", str(src), "--out", str(tmp / "o.zarr")], side.name
 
 
+def _case_utia_too_large(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    f = fuzz.png_bomb(sorted(src.rglob("*.png"))[1])
+    return ["import", str(src), "--out", str(tmp / "o.zarr")], f.name
+
+
+def _case_utia_overflow(T, tmp):
+    src = shutil.copytree(T.utia_folder(), tmp / "u")
+    # values / 1e-6 reach 1e6: beyond float16's 65504 (the default store type)
+    return ["import", str(src), "--exposure", "1e-6", "--out", str(tmp / "o.zarr")], ".png"
+
+
+def _case_ubo_overflow(T, tmp):
+    from btfscan.io import write_ubo2014
+
+    planes = [(np.ones(1), np.full((12, 1), 400.0), np.full((6, 1), 400.0))]  # products 1.6e5 > 65504
+    p = write_ubo2014(tmp / "x.btf", lights=np.array([[0.0, 0.0], [30.0, 90.0]]),
+                      views=np.array([[0.0, 0.0], [45.0, 180.0]]), width=3, height=2, planes=planes, variant="FMF0")
+    return ["import", str(p), "--out", str(tmp / "o.zarr")], "x.btf"
+
+
 def _case_ubo_signature(T, tmp):
     return _ubo(T, tmp, b"NOTABTF" + bytes(100)), "x.btf"
 
@@ -248,7 +273,7 @@ def _case_rig_toml(T, tmp):
 
 def _case_rig_field(T, tmp):
     cap = _capture(T, tmp)
-    _rig_edit(cap, 'codec = "mjpeg"', 'codec = "h264"')
+    _rig_edit(cap, 'codec = "mjpeg"', 'codec = "vp9"')
     return _process(cap, tmp), "camera.codec"
 
 
@@ -351,6 +376,28 @@ def _case_evaluate_mismatch(T, tmp, ):
     return ["evaluate", str(a), str(b)], "b.zarr"
 
 
+def _case_view_no_pitch(T, tmp):
+    from btfscan.geometry import btf_directions
+    from btfscan.io import write_imageset
+
+    p = write_imageset(tmp / "np.zarr", np.ones((6561, 2, 2, 3), np.float16), btf_directions(), kind="btf",
+                       sampling="utia81")
+    return ["view", str(p), "--no-browser"], "np.zarr: pixel_pitch_mm"
+
+
+def _case_view_not_a_product(T, tmp):
+    from btfscan.geometry import btf_directions
+    from btfscan.io import write_imageset
+
+    p = write_imageset(tmp / "np.zarr", np.ones((6560, 2, 2, 3), np.float16), btf_directions()[1:], kind="btf",
+                       sampling="custom", pixel_pitch_mm=0.1)
+    return ["view", str(p), "--no-browser"], "np.zarr: directions"
+
+
+def _case_view_components(T, tmp):
+    return ["view", str(tmp / "b.zarr"), "--components", "0", "--no-browser"], "--components"
+
+
 def _case_material_unknown(T, tmp):
     return ["reference", "velvet99", "--size", "4", "--out", str(tmp / "r.zarr")], "velvet99"
 
@@ -380,13 +427,16 @@ CASES = [
     Case("utia-folder-mismatch", _case_utia_folder_mismatch),
     Case("utia-image-size", _case_utia_size),
     Case("utia-sidecar", _case_utia_sidecar, match="JSON"),
+    Case("utia-image-too-large", _case_utia_too_large, match="9000×9000"),
+    Case("import-values-overflow", _case_utia_overflow, match="overflow float16"),
+    Case("ubo2014-values-overflow", _case_ubo_overflow, match="overflow float16"),
     Case("ubo2014-signature", _case_ubo_signature, match="signature"),
     Case("ubo2014-truncated", _case_ubo_truncated),
     Case("ubo2014-inconsistent", _case_ubo_trailing),
     Case("capture-missing", _case_capture_missing),
     Case("rig-missing", _case_rig_missing),
     Case("rig-not-toml", _case_rig_toml, match="TOML"),
-    Case("rig-field-choice", _case_rig_field, match="h264"),
+    Case("rig-field-choice", _case_rig_field, match="vp9"),
     Case("rig-field-range", _case_rig_range),
     Case("rig-slice-elevation", _case_rig_slice_elevation),
     Case("rig-slices-incomplete", _case_rig_slices_missing, match="missing"),
@@ -401,8 +451,12 @@ CASES = [
     Case("black-brdf-values", _case_black_nan, match="NaN"),
     Case("calibration-empty", _case_calibration_empty),
     Case("export-components", _case_export_components, status=2),
+    Case("simulate-codec-container", _case_simulate_codec_container, status=2, match="--codec mjpeg"),
     Case("evaluate-mismatch", _case_evaluate_mismatch),
     Case("material-unknown", _case_material_unknown, match="known materials"),
+    Case("view-no-pitch", _case_view_no_pitch, match="physical size"),
+    Case("view-not-a-product", _case_view_not_a_product, match="light × view product"),
+    Case("view-components", _case_view_components, status=2),
 ]
 
 
@@ -451,3 +505,85 @@ def test_capture_warnings_name_the_slice():
     sat = np.zeros(40)
     sat[:19] = 0.9  # highlights in fewer than half the frames: not overexposed throughout
     assert capture_warnings(_scan(sat), good, "x") == [] and CLIPPED_WARN < 0.9
+
+
+def test_damaged_video_frames_are_named_and_not_used(T, tmp_path):
+    """M-JPEG frames cut short in the middle, which FFmpeg conceals silently: found by the scan,
+    named in a warning and left out of the usable frames; most frames damaged is an error."""
+    from btfscan import BtfscanError
+    from btfscan.process import capture_warnings, scan_video
+
+    v = tmp_path / "v.avi"
+    v.write_bytes(T.video())
+    clean = scan_video(v, progress=False)
+    assert clean.corrupt.tolist() == [] and clean.outliers.tolist() == []
+    fuzz.damage_frame(v, v, 2)
+    scan = scan_video(v, progress=False)
+    assert scan.n_frames == clean.n_frames == 6 and scan.corrupt.tolist() == [2]
+    np.testing.assert_array_equal(np.delete(scan.brightness, 2), np.delete(clean.brightness, 2))
+    (w,) = capture_warnings(scan, {}, "slice axial_30_30 (v.avi)")
+    assert w.startswith("slice axial_30_30 (v.avi): 1 frame(s) hold damaged data (frame 2;"), w
+    for k in (0, 4, 5):
+        fuzz.damage_frame(v, v, k)
+    with pytest.raises(BtfscanError, match=r"v\.avi: 4 of 6 frames hold damaged data \(first: frame 0\)"):
+        scan_video(v, progress=False)
+
+
+def test_outlier_frames_name_a_frame_off_both_neighbours():
+    """A frame far from both neighbours, which agree, is an outlier; a steady fast change is not."""
+    from btfscan.process import outlier_frames
+
+    steady = np.full(20, 6.0)
+    steady[0] = np.nan
+    skip = np.full(20, 12.0)
+    skip[:2] = np.nan
+    assert outlier_frames(steady, skip).tolist() == []
+    step, two = steady.copy(), skip.copy()
+    step[[9, 10]] = 40.0  # frame 9 off frames 8 and 10 ...
+    two[10] = 6.0  # ... which agree with each other
+    assert outlier_frames(step, two).tolist() == [9]
+    assert outlier_frames(step[:2], two[:2]).tolist() == []
+
+
+BOUND_CASES = [  # (catalogue entry, options of the model method, the text the message must hold)
+    ("model-bound-where", {"bound_where": "everywhere"}, "bound_where must be 'extrapolated' or 'unmeasured', got 'everywhere'"),
+    ("model-bound-cone", {"bound_cone_deg": 0}, "bound_cone_deg must lie in (0, 90] degrees, got 0"),
+    ("model-bound-cone", {"bound_cone_deg": 120.0}, "bound_cone_deg must lie in (0, 90] degrees, got 120.0"),
+    ("model-residual-method", {"residual_method": "cubic"}, "unknown residual_method 'cubic'"),
+    ("model-residual-method", {"residual_method": "model"}, "residual_method must be a linear method"),
+]
+
+
+@pytest.fixture(scope="module")
+def slice_geometry():
+    from btfscan.geometry import rig_slices
+
+    specs = rig_slices()
+    pv = np.arange(0.0, 360.0, 45.0)
+    d = np.concatenate([s.directions(pv) for s in specs])
+    return {"slice_directions": d, "slice_index": np.repeat(np.arange(8), len(pv)), "slices": specs,
+            "target_directions": d[:16]}
+
+
+@pytest.mark.parametrize("code, options, text", BOUND_CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(BOUND_CASES)])
+def test_model_bound_option_errors_name_the_option(code, options, text, slice_geometry):
+    from btfscan import BtfscanError
+    from btfscan.reconstruct import prepare
+
+    with pytest.raises(BtfscanError) as exc:
+        prepare("model", **slice_geometry, **options)
+    assert str(exc.value).startswith("method 'model': ") and text in str(exc.value), str(exc.value)
+    assert f"### `{code}`" in DOC.read_text(encoding="utf-8")
+
+
+def test_extrapolation_bound_needs_the_bound(slice_geometry):
+    from btfscan import BtfscanError
+    from btfscan.reconstruct import prepare
+
+    p = prepare("model", **slice_geometry, bound=False)
+    block = np.full((len(slice_geometry["slice_directions"]), 1, 1, 3), 0.5, np.float32)
+    with pytest.raises(BtfscanError, match=r"^method 'model': extrapolation_bound needs the option bound=True$"):
+        p.extrapolation_bound(block)
+    assert "### `model-bound-needs-bound`" in DOC.read_text(encoding="utf-8")
+    bounded = prepare("model", **slice_geometry).extrapolation_bound(block)
+    assert bounded.shape == (16, 1, 1, 3) and not np.isnan(bounded).any()

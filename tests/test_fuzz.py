@@ -84,6 +84,32 @@ def test_brdf_with_nan_is_refused(templates, tmp_path):
         read_utia_brdf(tmp_path / "x.brdf")
 
 
+def test_a_png_bomb_in_a_utia_folder_is_refused_from_its_header(templates, tmp_path):
+    """A PNG whose header declares 9000×9000 pixels: OpenCV decodes such a file (a few hundred kB
+    of zeros when complete) for ≈ 12 s into 243 MB; the reader refuses it from the header."""
+    from btfscan.io import import_utia
+
+    src = _copy(templates.utia_folder(), tmp_path / "u")
+    bomb = fuzz.png_bomb(sorted(src.rglob("*.png"))[1], 9000)
+    with pytest.raises(BtfscanError, match=rf"{bomb.name}: the PNG header says 9000×9000 pixels"):
+        import_utia(src, tmp_path / "o.zarr", progress=False, workers=1)
+    assert not (tmp_path / "o.zarr").exists()
+
+
+def test_slow_cases_are_read_again(templates, tmp_path):
+    """A case over the limit is timed again on the same input (kept for profiling): slow when the
+    rerun is over the limit too, a stall of the machine when it is not."""
+    slow_before = fuzz.SLOW_S
+    try:
+        fuzz.SLOW_S = 0.0  # every case is "over the limit", and so is every rerun
+        r = fuzz.run_target("chart-file", 3, templates=templates, keep=tmp_path)
+    finally:
+        fuzz.SLOW_S = slow_before
+    assert r.cases == 3 and r.slow == 3 and r.stalls == 0 and len(r.slowest) == 3
+    kept = [Path(k[3]) for k in r.slowest]
+    assert all((k / "chart.toml").is_file() for k in kept)  # the input of each case, to profile
+
+
 def test_a_killed_reconstruct_leaves_nothing_that_looks_complete(tmp_path, run_cli):
     """One SIGKILL of `btfscan reconstruct` mid-write: only a .partial stays; the rerun succeeds and
     equals a clean run (``make fuzz`` kills every writing command many times)."""

@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("tile",),
     ("evaluate",),
     ("render",),
-    ("studies",),
+    ("studies", "batch"),
     ("web",),
 )
 CLI_LAYER = len(LAYERS)
@@ -260,12 +260,12 @@ CLI_MAIN_ALLOWED = ("tests/conftest.py", "tests/test_cli.py", "src/btfscan/demo/
 #: Test files whose tests include tests of a command (through the ``run_cli`` fixture); every other
 #: test goes through the library.
 RUN_CLI_ALLOWED = (
-    "tests/test_compress.py", "tests/test_demo.py", "tests/test_design.py",
+    "tests/test_batch.py", "tests/test_check.py", "tests/test_compress.py", "tests/test_demo.py", "tests/test_design.py",
     "tests/test_errors.py", "tests/test_evaluate.py", "tests/test_formats.py", "tests/test_fuzz.py",
     "tests/test_materials.py", "tests/test_outputs.py", "tests/test_process_accuracy.py",
     "tests/test_process_pipeline.py", "tests/test_reconstruct.py", "tests/test_render.py",
     "tests/test_sparse.py", "tests/test_studies.py", "tests/test_svbrdf_export.py", "tests/test_tile.py",
-    "tests/test_ubo2014.py",
+    "tests/test_ubo2014.py", "tests/test_web_study.py",
 )
 
 

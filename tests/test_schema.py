@@ -75,10 +75,10 @@ def test_errors_name_the_file_and_the_field(d, message):
 
 def test_rig_schema_wording():
     d = rig_to_dict(default_rig())
-    d["camera"]["codec"] = "h264"
+    d["camera"]["codec"] = "vp9"
     with pytest.raises(BtfscanError) as exc:
         rig_from_dict(d, source="rig.toml")
-    assert str(exc.value) == "rig.toml: field 'camera.codec': expected one of 'mjpeg', got 'h264'"
+    assert str(exc.value) == "rig.toml: field 'camera.codec': expected one of 'mjpeg', 'h264', 'hevc', got 'vp9'"
     d = rig_to_dict(default_rig())
     d["slices"][4]["camera_elevation_deg"] = 50.0
     with pytest.raises(BtfscanError, match=r"field 'slices\[4\]\.camera_elevation_deg': expected one of "

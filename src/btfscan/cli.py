@@ -27,6 +27,7 @@ from btfscan._errors import BtfscanError
 _CLI_MODULES = (
     "btfscan.materials._cli",
     "btfscan.simulate._cli",
+    "btfscan.process._check_cli",
     "btfscan.process._cli",
     "btfscan.reconstruct._cli",
     "btfscan.tile._cli",
@@ -34,7 +35,47 @@ _CLI_MODULES = (
     "btfscan.render._cli",
     "btfscan.io._cli",
     "btfscan.studies._cli",
+    "btfscan.batch._cli",
+    "btfscan.web._cli",
+    "btfscan.web._study_cli",
     "btfscan.demo._cli",
+)
+
+#: Every command with the ``_cli`` module that registers it and its one-line help: ``btfscan
+#: --help`` lists them, and ``btfscan CMD`` imports only CMD's module, so that starting the command
+#: line imports no stage's dependencies (tests/test_cli.py checks that this table and the modules
+#: agree). A module of ``_CLI_MODULES`` that is missing here is imported for every command.
+_COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("materials", "btfscan.materials._cli", "list the procedural reference materials"),
+    ("reference", "btfscan.materials._cli", "write the dense 81x81 BTF of a material patch"),
+    ("sparse", "btfscan.simulate._cli", "sample the rig's eight slices (240 images) from a material or a dense BTF"),
+    ("simulate", "btfscan.simulate._cli",
+     "record the eight slice videos of a material on the virtual gantry (a capture folder)"),
+    ("check", "btfscan.process._check_cli",
+     "is a capture folder complete and consistent? (in seconds, before processing)"),
+    ("process", "btfscan.process._cli",
+     "capture folder (8 videos + calibration + targets) -> registered, calibrated slice set"),
+    ("reconstruct", "btfscan.reconstruct._cli", "reconstruct the 81×81 BTF from a slice set"),
+    ("tile", "btfscan.tile._cli", "cut the smallest seamless repetitive tile of a BTF"),
+    ("evaluate", "btfscan.evaluate._cli", "PSNR and SSIM of a BTF against a reference BTF"),
+    ("render", "btfscan.render._cli",
+     "render a BTF on a shape (plane, sphere, cylinder, cloth, OBJ/PLY) to PNG or EXR"),
+    ("export", "btfscan.io._cli",
+     "write a BTF store as a UTIA BTF folder (tvTTT_pvPPP/tlTTT_plPPP_tvTTT_pvPPP.png|.exr)"),
+    ("compress", "btfscan.io._cli",
+     "factorise a BTF store into ABRDF eigen-vectors x eigen-images (a compact BTF store)"),
+    ("import", "btfscan.io._cli", "read a UTIA BTF folder or a Bonn UBO2014 .btf file into a BTF store"),
+    ("light-study", "btfscan.studies._cli",
+     "how well the light calibration recording measures LEDs that are off their nominal directions"),
+    ("quality-table", "btfscan.studies._cli",
+     "reference -> sparse slices -> reconstruction -> evaluate, for every material and method"),
+    ("compare-methods", "btfscan.studies._cli", "compare every reconstruction method against exact references"),
+    ("design-study", "btfscan.studies._cli", "sweep the rig's arm offset α (and elevations): quality against α"),
+    ("process-accuracy", "btfscan.studies._cli", "check a processed slice set against a simulated capture's truth"),
+    ("batch", "btfscan.batch._cli", "process and reconstruct many captures on a Dask cluster"),
+    ("view", "btfscan.web._cli", "view one or two BTFs or slice sets in the browser (WebGL2)"),
+    ("study", "btfscan.web._study_cli", "the paper's 2AFC realism study in the browser: create, serve, results"),
+    ("demo", "btfscan.demo._cli", "the whole pipeline on a built-in material, with the paper's figures in report.html"),
 )
 
 
@@ -111,7 +152,10 @@ def _stdout_closed() -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None, *, lazy: bool = False) -> argparse.ArgumentParser:
+    """The ``btfscan`` parser with every command registered by its module (the default), or, with
+    ``lazy``, only ``command``'s module imported and the other commands listed by name and help
+    (:data:`_COMMANDS`) without importing theirs; what ``main`` uses, for a quick start."""
     parser = argparse.ArgumentParser(
         prog="btfscan",
         description="Approximate BTF acquisition with a portable gantry: simulate, process, reconstruct, evaluate.",
@@ -119,16 +163,39 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"btfscan {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in _CLI_MODULES:
-        importlib.import_module(name).register(sub)
+    listed = {name: module for name, module, _ in _COMMANDS}
+    if lazy:
+        wanted = {m for m in _CLI_MODULES if m not in listed.values() or listed.get(command) == m}
+    else:
+        wanted = set(_CLI_MODULES)
+    for module in _CLI_MODULES:
+        if module in wanted:
+            importlib.import_module(module).register(sub)
+        else:
+            for name, mod, text in _COMMANDS:
+                if mod == module and name not in sub.choices:
+                    sub.add_parser(name, help=text, add_help=False)
     return parser
+
+
+def _command_word(argv: Sequence[str]) -> str | None:
+    """The command named in ``argv``: its first word that is not an option (the top level has no
+    option that takes a value)."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     command = "btfscan"
+    program = argv is None
     try:
-        parser = build_parser()
+        argv = list(sys.argv[1:] if argv is None else argv)
+        parser = build_parser(_command_word(argv), lazy=True)
         try:
             args = parser.parse_args(argv)
         except SystemExit as exc:  # --help, --version (0) and usage errors (2), already printed
@@ -145,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"\n{command}: interrupted", file=sys.stderr)
-        if argv is None:  # the program itself: end now, before the interpreter's shutdown waits for
+        if program:  # the program itself: end now, before the interpreter's shutdown waits for
             # I/O threads whose interrupted work would print tracebacks (a .partial stays by design)
             sys.stdout.flush()
             sys.stderr.flush()

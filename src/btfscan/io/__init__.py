@@ -47,6 +47,7 @@ from btfscan.io._rig import (  # noqa: E402
     Camera,
     Chart,
     Gantry,
+    LightCalibration,
     Rig,
     SliceEntry,
     default_rig,
@@ -69,7 +70,7 @@ from btfscan.io._utia_brdf import SHAPE as UTIA_BRDF_SHAPE  # noqa: E402
 from btfscan.io._utia_brdf import UtiaBrdf, black_reference_brdf, read_utia_brdf, write_utia_brdf  # noqa: E402
 
 __all__ += [
-    "Board", "Calibration", "Camera", "Capture", "Chart", "ChartData", "Gantry", "Rig", "SliceEntry",
+    "Board", "Calibration", "Camera", "Capture", "Chart", "ChartData", "Gantry", "LightCalibration", "Rig", "SliceEntry",
     "TRUTH_FRAME_COLUMNS", "default_chart_path", "default_rig", "load_capture", "load_chart", "load_rig",
     "load_truth", "recording_order", "rig_from_dict", "rig_to_dict", "save_rig", "write_truth_frames",
     "UTIA_BRDF_BYTES", "UTIA_BRDF_SHAPE", "UtiaBrdf", "black_reference_brdf", "read_utia_brdf", "write_utia_brdf",

@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from btfscan import __version__
 from btfscan._errors import BtfscanError
-from btfscan.io._store import StoreMetadata
+from btfscan.io._store import StoreMetadata, cast_images
 
 LAYOUT = "factorised-svd"
 #: Orthonormal opponent colour axes (rows): achromatic, red–green, yellow–blue.
@@ -193,6 +193,7 @@ def factorise_btf(
     from tqdm import tqdm
 
     src = _as_source(source)
+    where = str(source) if isinstance(source, (str, os.PathLike)) else "the BTF"
     n, h, w, _ = (int(x) for x in src.shape)
     k_a = int(components)
     k_c = max(1, k_a // 4) if chroma_components is None else int(chroma_components)
@@ -269,7 +270,8 @@ def factorise_btf(
         wk = wv[:, np.argsort(evals)[::-1][: ks[c]]]
         a = qs[c].astype(np.float64) @ wk
         e = bt @ wk
-        e16 = e.astype(np.float16)
+        e16 = cast_images(e, np.float16, f"{where}: eigen-images of opponent channel {c}",
+                          hint="scale the BTF's values down before compressing it (float16 eigen-images)")
         d = e16.astype(np.float64) - e
         me = zs[c] @ wk
         sq += np.sum((a @ (e.T @ e + d.T @ d)) * a, axis=1) - 2 * np.sum(a * me, axis=1)

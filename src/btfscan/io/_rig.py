@@ -16,10 +16,10 @@ error. Lengths in mm, angles in degrees; the board frame is described in
 True
 >>> [s.name for s in rig.slices][:3]
 ['axial_30_30', 'axial_65_30', 'diagonal_65_30']
->>> rig_from_dict({**rig_to_dict(rig), "camera": {"codec": "h264"}})
+>>> rig_from_dict({**rig_to_dict(rig), "camera": {"codec": "vp9"}})
 Traceback (most recent call last):
 ...
-btfscan._errors.BtfscanError: rig.toml: field 'camera.codec': expected one of 'mjpeg', got 'h264'
+btfscan._errors.BtfscanError: rig.toml: field 'camera.codec': expected one of 'mjpeg', 'h264', 'hevc', got 'vp9'
 """
 
 from __future__ import annotations
@@ -44,7 +44,9 @@ RIG_VERSION = 1
 RESPONSES = ("srgb", "gamma2.2", "linear")
 ROTATIONS = ("ccw", "cw")
 CALIBRATION_KINDS = ("stills", "video")
-CODECS = ("mjpeg",)
+CODECS = ("mjpeg", "h264", "hevc")
+COLOUR_RANGES = ("auto", "limited", "full")
+COLOUR_MATRICES = ("auto", "bt601", "bt709")
 SLICE_KINDS = ("axial", "diagonal")
 
 
@@ -59,6 +61,9 @@ class Gantry:
     camera_distance_mm: float = setting(250.0, lo=20, hi=5000)  # camera centre to board origin
     start_camera_azimuth_deg: float = setting(0.0, lo=-360, hi=360)  # camera azimuth at the start of every slice
     led_beam_deg: float = setting(20.0, lo=1, hi=180)  # full beam angle of the LED optics (frosted)
+    #: nominal speed of the arms (deg/s): one turn takes 360/speed s (paper §IV-B: 30 s a slice);
+    #: the motor's true speed is measured from the frames, this says how long a video must be
+    speed_deg_s: float = setting(12.0, lo=0.01, hi=3600)
 
     def _validate(self, fail) -> None:
         if self.light_elevations_deg[0] >= self.light_elevations_deg[1]:
@@ -74,7 +79,11 @@ class Camera:
     model: str = "compact camera (Panasonic Lumix DMC-FT3 class)"
     resolution: tuple[int, int] = setting((1280, 720), lo=16, hi=16384)
     fps: float = setting(30.0, lo=0, hi=1000, lo_open=True)
-    codec: str = setting("mjpeg", choices=CODECS)
+    codec: str = setting("mjpeg", choices=CODECS)  # the videos' codec as FFmpeg names it
+    # how the videos' YCbCr samples become RGB: auto takes the stream's tags (untagged: M-JPEG full
+    # range BT.601, other codecs limited range, BT.709 from 720 lines up); set them for a stream that lies
+    range: str = setting("auto", choices=COLOUR_RANGES)  # auto | limited (16-235) | full (0-255)
+    matrix: str = setting("auto", choices=COLOUR_MATRICES)  # auto | bt601 | bt709
     response: str = setting("srgb", choices=RESPONSES)  # assumed tone curve of the 8-bit video: srgb | gamma2.2 | linear
     exposure_compensation_ev: float = setting(-0.667, lo=-5, hi=5)
     auto_exposure: bool = True
@@ -154,6 +163,18 @@ class Calibration:
 
 
 @dataclass(frozen=True)
+class LightCalibration:
+    """The light calibration recording: stills of a chrome ball on the board, one LED lit
+    (``docs/lights.md``). Files ``L1_*.png`` show the lower LED lit, ``L2_*.png`` the upper one,
+    taken at several arm positions with the gears in ``kind`` coupling; the ball lies near the
+    centre of the opening, clear of the white border in every still."""
+
+    path: str = "calibration/lights"  # folder of the stills; missing: the nominal LED directions are used
+    ball_diameter_mm: float = setting(15.0, lo=1, hi=100)
+    kind: str = setting("diagonal", choices=SLICE_KINDS)  # arm coupling during the recording
+
+
+@dataclass(frozen=True)
 class SliceEntry:
     """One recorded slice, in recording order."""
 
@@ -185,6 +206,7 @@ class Rig:
     chart: Chart = field(default_factory=Chart)
     black: BlackReference = field(default_factory=BlackReference)
     calibration: Calibration = field(default_factory=Calibration)
+    lights: LightCalibration = field(default_factory=LightCalibration)
     slices: tuple[SliceEntry, ...] = ()
     name: str = "btfscan portable gantry"
     notes: str = ""

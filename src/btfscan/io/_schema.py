@@ -6,7 +6,7 @@ dataclass for a ``[table]``, ``tuple[D, ...]`` of a dataclass ``D`` for an ``[[a
 tables) and :func:`setting` adds its range or choices. :func:`read_dataclass` checks a parsed
 table against it and builds the dataclass; every error names the file and the field::
 
-    rig.toml: field 'camera.codec': expected one of 'mjpeg', got 'h264'
+    rig.toml: field 'camera.codec': expected one of 'mjpeg', 'h264', 'hevc', got 'vp9'
 
 A dataclass may define ``_validate(self, fail)`` for checks across its fields; it calls
 ``fail(field, expected, got)`` (the field relative to the dataclass's table) to refuse.

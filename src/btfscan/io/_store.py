@@ -10,6 +10,7 @@ and only when btfscan wrote it (:mod:`btfscan.io._outputs`).
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,32 @@ def _compressors(compression: str, kind: str) -> Any:
     return [BloscCodec(cname="lz4", clevel=3, shuffle="shuffle")]
 
 
+def cast_images(data: ArrayLike, dtype: Any, where: str, *,
+                hint: str = "write float32 (--dtype float32) or lower the exposure") -> NDArray:
+    """``data`` as ``dtype``; finite values that the cast turns into ±inf (float16 holds at most
+    65504) raise :class:`btfscan.BtfscanError` naming ``where`` (and what to do, ``hint``) instead
+    of a NumPy warning.
+
+    >>> cast_images(np.array([1.0, 7e4]), np.float16, "x.zarr")
+    Traceback (most recent call last):
+    ...
+    btfscan._errors.BtfscanError: x.zarr: 1 values (largest 7e+04) overflow float16 (at most 65504); write float32 (--dtype float32) or lower the exposure
+    """
+    arr = np.asarray(data)
+    dt = np.dtype(dtype)
+    if dt.kind != "f" or arr.dtype.kind != "f" or dt.itemsize >= arr.dtype.itemsize:
+        return arr.astype(dt, copy=False)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(dt)
+    bad = np.isinf(out)
+    if bad.any():
+        over = bad & np.isfinite(arr)
+        if over.any():
+            raise BtfscanError(f"{where}: {int(over.sum())} values (largest {float(np.abs(arr[over]).max()):.3g}) "
+                               f"overflow {dt.name} (at most {float(np.finfo(dt).max):.0f}); {hint}")
+    return out
+
+
 def write_region(array: zarr.Array, start: Sequence[int], data: NDArray) -> None:
     """``array[start : start + data.shape] = data``, writing whole uncompressed chunks directly.
 
@@ -59,7 +86,8 @@ def write_region(array: zarr.Array, start: Sequence[int], data: NDArray) -> None
     gigabytes a reconstruction produces; for an uncompressed array on a local
     store a chunk file is just the chunk's C-order little-endian bytes, so full
     chunks inside the region are written as files (atomically, via a temporary
-    name) and only partial chunks go through zarr.
+    name), edge chunks of the array padded to the chunk shape with the fill value as zarr stores
+    them, and only chunks the region covers in part go through zarr.
     """
     data = np.asarray(data, dtype=array.dtype)
     shape, chunks = tuple(array.shape), tuple(array.metadata.chunk_grid.chunk_shape)
@@ -81,16 +109,21 @@ def write_region(array: zarr.Array, start: Sequence[int], data: NDArray) -> None
         c_lo = [ci * c for ci, c in zip(cidx, chunks)]
         c_hi = [min(a + c, n) for a, c, n in zip(c_lo, chunks, shape)]
         sel = tuple(slice(a - o, b - o) for a, b, o in zip(c_lo, c_hi, lo))
-        full = all(a >= l and b <= h and b - a == c for a, b, l, h, c in zip(c_lo, c_hi, lo, hi, chunks))
-        if not full:  # edge or partial chunk: let zarr pad and merge it
+        covered = all(a >= l and b <= h for a, b, l, h in zip(c_lo, c_hi, lo, hi))
+        if not covered:  # the region covers part of the chunk: let zarr merge it with what is there
             array[tuple(slice(max(a, l), min(b, h)) for a, b, l, h in zip(c_lo, c_hi, lo, hi))] = data[
                 tuple(slice(max(a, l) - o, min(b, h) - o) for a, b, l, h, o in zip(c_lo, c_hi, lo, hi, lo))
             ]
             continue
+        part = data[sel]
+        if part.shape != chunks:  # an edge chunk, stored at the full chunk shape: pad with the fill value
+            padded = np.full(chunks, array.metadata.fill_value, dtype=array.dtype)
+            padded[tuple(slice(0, n) for n in part.shape)] = part
+            part = padded
         key = root / array.metadata.chunk_key_encoding.encode_chunk_key(cidx)
         key.parent.mkdir(parents=True, exist_ok=True)
-        tmp = key.with_name(key.name + f".tmp{os.getpid()}")
-        np.ascontiguousarray(data[sel]).tofile(tmp)
+        tmp = key.with_name(key.name + f".tmp{os.getpid()}.{threading.get_ident()}")
+        np.ascontiguousarray(part).tofile(tmp)
         os.replace(tmp, key)
 
 
@@ -239,13 +272,14 @@ class ImageSetWriter:
             raise BtfscanError(f"{self.path}: images to write must be (n, {h}, {w}, 3), got {arr.shape}")
         if start < 0 or start + arr.shape[0] > n:
             raise BtfscanError(f"{self.path}: images {start}..{start + arr.shape[0] - 1} exceed the {n} images")
-        self.images[start : start + arr.shape[0]] = arr.astype(self.images.dtype, copy=False)
+        self.images[start : start + arr.shape[0]] = cast_images(
+            arr, self.images.dtype, f"{self.path}: images {start}..{start + arr.shape[0] - 1}")
 
     def write_block(self, rows: slice, cols: slice, block: ArrayLike) -> None:
         """Write all images of a block of texels: (N, h, w, 3)."""
-        arr = np.asarray(block)
         r0 = rows.start or 0
         c0 = cols.start or 0
+        arr = cast_images(block, self.images.dtype, f"{self.path}: texels from row {r0}, column {c0}")
         write_region(self.images, (0, r0, c0, 0), arr)
 
     def update_attrs(self, **attrs: Any) -> None:

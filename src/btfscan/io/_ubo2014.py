@@ -676,7 +676,7 @@ def import_ubo2014(
     """
     from tqdm import tqdm
 
-    from btfscan.io._store import create_imageset
+    from btfscan.io._store import cast_images, create_imageset
 
     b = read_ubo2014(path)
     dirs, sampling = _utia_or_custom(b.lights, b.views)
@@ -699,5 +699,9 @@ def import_ubo2014(
             imgs = b.images(slice(start, stop))
             if not b.cosine_flag:
                 imgs *= cos_i[start:stop, None, None, None]
-            wr.write(start, imgs)
+            where = f"{Path(path)}: images {start}..{stop - 1}"
+            if not np.isfinite(imgs).all():
+                raise BtfscanError(f"{where}: {int((~np.isfinite(imgs)).sum())} decoded values are not finite "
+                                   "(the factors' product overflows); expected finite linear RGB")
+            wr.write(start, cast_images(imgs, dtype, where))
     return Path(out)

@@ -117,9 +117,29 @@ def _write_exr(path: Path, img: NDArray[np.float32]) -> None:
         f.write(str(path))
 
 
+#: the most pixels an image of a BTF folder may have (a UTIA BTF image is at most a few megapixels)
+MAX_IMAGE_PIXELS = 1 << 26
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk, None when the file does not start like a PNG."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+    except OSError:
+        return None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
 def _read_png(path: Path) -> NDArray[np.float32]:
     import cv2
 
+    size = _png_size(path) if path.is_file() else None
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise BtfscanError(f"{path}: the PNG header says {size[0]}×{size[1]} pixels, more than the "
+                           f"{MAX_IMAGE_PIXELS} an image of a BTF may have (a damaged header?)")
     v = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if v is None:
         raise BtfscanError(f"{path}: not a readable PNG")
@@ -140,6 +160,11 @@ def _read_exr(path: Path) -> NDArray[np.float32]:
     import OpenEXR
 
     try:
+        with OpenEXR.File(str(path), header_only=True) as f:
+            (x0, y0), (x1, y1) = (tuple(int(v) for v in c) for c in f.header()["dataWindow"])
+        if (x1 - x0 + 1) * (y1 - y0 + 1) > MAX_IMAGE_PIXELS:
+            raise BtfscanError(f"{path}: the EXR header says {x1 - x0 + 1}×{y1 - y0 + 1} pixels, more than the "
+                               f"{MAX_IMAGE_PIXELS} an image of a BTF may have (a damaged header?)")
         with OpenEXR.File(str(path), separate_channels=True) as f:
             ch = f.channels()
             if not all(k in ch for k in "RGB"):
@@ -281,7 +306,7 @@ def import_utia(
     """
     from tqdm import tqdm
 
-    from btfscan.io._store import create_imageset
+    from btfscan.io._store import cast_images, create_imageset
 
     root = Path(in_dir)
     check_output(out_path, force=overwrite, kind="imageset")
@@ -315,7 +340,14 @@ def import_utia(
         img = read(files[i])
         if img.shape != (h, w, 3):
             raise BtfscanError(f"{files[i]}: image is {img.shape[1]}×{img.shape[0]}, expected {w}×{h} like {files[0].name}")
-        return img / np.float32(exp) if fmt == "png" else img
+        if fmt == "png":
+            with np.errstate(over="ignore"):
+                img = img / np.float32(exp)
+        if not np.isfinite(img).all():
+            what = f"divided by the exposure {exp:g}" if fmt == "png" else "in the file"
+            raise BtfscanError(f"{files[i]}: {int((~np.isfinite(img)).sum())} values are not finite ({what}); "
+                               "expected finite linear RGB (check the exposure or the file)")
+        return cast_images(img, dtype, str(files[i]))
 
     with create_imageset(
         out_path,

@@ -3,14 +3,20 @@
 
 Stages, each a pure function usable on its own:
 
-- frames: :func:`scan_video`, :func:`select_frames`, :func:`decode_frames`, :func:`fit_rotation`
+- frames: :func:`scan_video`, :func:`select_frames`, :func:`decode_frames`, :func:`fit_rotation`;
+  the videos cameras write (H.264, HEVC, M-JPEG; colour range and matrix, rotation, timestamps):
+  :func:`video_info`, :func:`iter_frames`, :func:`range_warnings`, :class:`VideoColour`
 - calibration: :func:`calibrate_camera`, :class:`Undistorter`
 - registration: :func:`detect_border`, :func:`solve_pose`, :func:`projection_map`,
   :func:`fit_sample_plane` (PCA-compression criterion)
-- directions: :func:`view_angles`, :func:`light_position`, :func:`light_angles`
+- directions: :func:`view_angles`, :func:`light_position`, :func:`light_angles`; the LEDs'
+  directions measured from the light calibration recording: :func:`estimate_lights`
+  (:class:`LightEstimate`; docs/lights.md)
 - photometry: :func:`linearize`, :func:`compensation_factor` (Eq. 1–2), :func:`resample_azimuth`,
   :func:`fit_colour_matrix`, :func:`delta_e2000`; the per-image trend across the crop from the
   texels' own directions: :func:`block_log_means`, :func:`fit_flat_fields`, :func:`flat_field`
+- before processing: :func:`check_capture` (``btfscan check``: is the capture folder complete
+  and consistent, in seconds; :class:`CaptureCheck`)
 - the whole pipeline: :func:`process_capture` with :class:`ProcessSettings`; its pieces:
   :func:`load_inputs` (:class:`CaptureInputs`), :func:`calibration_frames`,
   :func:`capture_warnings`, :class:`FrameRegistrar` (one frame onto the texel grid) and the
@@ -19,7 +25,18 @@ Stages, each a pure function usable on its own:
 
 from btfscan.process._calib import CameraModel, Undistorter, calibrate_camera, find_checkerboard
 from btfscan.process._cache import StageCache, file_fingerprint, stage_key
-from btfscan.process._directions import light_angles, light_position, sample_frame_rotation, view_angles
+from btfscan.process._check import CaptureCheck, Problem, VideoCheck, check_capture
+from btfscan.process._directions import arm_azimuth, light_angles, light_position, sample_frame_rotation, view_angles
+from btfscan.process._lights import (
+    LightEstimate,
+    estimate_lights,
+    fit_lights,
+    light_stage,
+    light_stills,
+    limb_direction,
+    mirror_points,
+    nearest_point,
+)
 from btfscan.process._frames import (
     FrameScan,
     FrameSelection,
@@ -28,12 +45,17 @@ from btfscan.process._frames import (
     decode_frames,
     fit_rotation,
     grid_window,
+    iter_frames,
     nominal_rotation,
+    outlier_frames,
+    range_warnings,
     scan_video,
     select_frames,
+    variable_rate,
     video_info,
     window_weights,
 )
+from btfscan.process._video import VideoColour, frame_rgb, resolve_colour
 from btfscan.process._photometric import (
     black_ring_points,
     block_log_means,
@@ -67,6 +89,9 @@ from btfscan.process._register import (
 )
 
 __all__ = [
+    "LightEstimate", "arm_azimuth", "estimate_lights", "fit_lights", "light_stage", "light_stills", "limb_direction",
+    "mirror_points", "nearest_point",
+    "CaptureCheck", "Problem", "VideoCheck", "check_capture",
     "CLIPPED_WARN", "CaptureInputs", "FrameRegistrar", "VideoInfo", "calibration_frames", "capture_warnings",
     "file_fingerprint", "load_inputs", "stage_key",
     "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
@@ -77,4 +102,6 @@ __all__ = [
     "linearize", "nominal_rotation", "pca_residual", "process_capture", "projection_map", "resample_azimuth",
     "sample_frame_rotation", "scan_video", "select_frames", "solve_pose", "texel_grid_mm", "video_info",
     "view_angles", "warp", "window_weights",
+    "VideoColour", "frame_rgb", "iter_frames", "range_warnings", "resolve_colour", "variable_rate",
+    "outlier_frames",
 ]

@@ -3,7 +3,9 @@
 θv, φv come from the camera's extrinsics (pose from the registered border corners and the
 intrinsics), expressed at the sample centre in the sample's own frame (the board frame moved
 down by the fitted height and tilted by the fitted tilt). φi follows from the arm coupling
-(axial φi = φv + α, diagonal φi = 360° + α − φv); θi from the LED's position on the rig.
+(axial φi = φv + α, diagonal φi = 360° + α − φv); θi from the LED's position on the rig: its
+elevation and azimuth offset as measured from the light calibration recording where the capture
+has one (``docs/lights.md``), else the rig file's nominal values.
 """
 
 from __future__ import annotations
@@ -42,9 +44,34 @@ def view_angles(rvec, tvec, plane: SamplePlane = SamplePlane(), point=None) -> t
     return float(t), float(ph)
 
 
-def light_position(spec: SliceSpec, phi_v: float, *, distance_mm: float) -> NDArray[np.float64]:
-    """LED position in the board frame (mm) for camera azimuth φv: nominal elevation θi of the
-    slice and φi from the arm coupling, at ``distance_mm`` from the board origin."""
+def arm_azimuth(theta_v: float, phi_v: float, plane: SamplePlane = SamplePlane()) -> float:
+    """Azimuth (degrees) of the camera arm about the rotation axis (the board frame's z) for a
+    camera seen from the sample centre at (θv, φv) in the tilted sample frame: the angle the arm
+    coupling turns the light arm by (paper §IV-C). On a tilted sample the two azimuths differ by up
+    to the tilt × cot θv (0.33° for a 0.19° tilt at θv = 30°).
+
+    >>> round(arm_azimuth(30.0, 123.0), 9), round(arm_azimuth(30.0, 90.0, SamplePlane(tilt_x=0.19 * np.pi / 180)), 3)
+    (123.0, 90.329)
+    """
+    t, p = np.radians(theta_v), np.radians(phi_v)
+    v = np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+    b = sample_frame_rotation(plane).T @ v
+    return float(np.degrees(np.arctan2(b[1], b[0])) % 360.0)
+
+
+def light_position(spec: SliceSpec, phi_v: float, *, distance_mm: float, lights=None) -> NDArray[np.float64]:
+    """LED position in the board frame (mm) for camera-arm azimuth φv (board frame, see
+    :func:`arm_azimuth`): elevation θi of the slice's LED and φi from the arm coupling, at
+    ``distance_mm`` from the board origin. Nominal unless
+    ``lights`` (a :class:`~btfscan.process.LightEstimate` from the light calibration recording,
+    ``docs/lights.md``) gives the LED's measured elevation and azimuth offset.
+
+    >>> from btfscan.geometry import SliceKind
+    >>> np.round(light_position(SliceSpec(SliceKind.AXIAL, 30, 30, 90), 0.0, distance_mm=200), 6).tolist()
+    [0.0, 100.0, 173.205081]
+    """
+    if lights is not None:
+        spec = lights.spec(spec)
     phi_i = float(spec.light_azimuth(phi_v))
     t, p = np.radians(spec.theta_i), np.radians(phi_i)
     return distance_mm * np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])

@@ -6,7 +6,10 @@ model maps frame index to camera azimuth; per slice 30 frames are chosen: 24 at 
 each the sharpest within ±4 frames, the two brightest frames of the sequence and, 1° on each
 side of them, four frames around the specular reflections. Only the chosen frames are then
 decoded at full resolution (for intra-only codecs such as M-JPEG the other packets are not
-decoded at all).
+decoded at all; for H.264/HEVC the decoder starts at the key frame before each wanted run).
+Frames are read as cameras write them (``btfscan.process._video``: colour range and matrix,
+display rotation, timestamps; ``docs/capture-format.md``); where the frame rate varies the
+rotation model runs on each frame's time (:attr:`FrameScan.positions`), not its index.
 """
 
 from __future__ import annotations
@@ -22,20 +25,34 @@ from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from btfscan._errors import BtfscanError
+from btfscan.process._video import VideoColour, frame_luma, frame_rgb, open_video, resolve_colour, rotate
 
 #: Codecs whose every frame is a key frame: packets can be skipped without decoding.
 _INTRA_CODECS = {"mjpeg", "ljpeg", "jpegls", "png", "rawvideo", "ffv1", "huffyuv", "ffvhuff", "utvideo", "prores"}
 _LOWRES_CODECS = {"mjpeg"}  # FFmpeg decoders that honour the "lowres" option
+_SEEK_FRAMES = 8  # frames an inter-frame decoder would rather decode than seek past (a seek flushes it)
 
 
 @dataclass
 class VideoInfo:
+    """What a video's container and first frame say: the upright frame size (after the display
+    rotation), frame rate, declared frame count, codec, rotation and colour (``docs/capture-format.md``)."""
+
     path: str
     width: int
     height: int
     fps: float
     n_frames: int  # as declared by the container (0 if unknown)
     codec: str
+    rotation: int = 0  # display rotation applied to every frame, degrees counter-clockwise
+    colour_range: str = "full"  # 'limited' | 'full' (VideoColour.range)
+    colour_matrix: str = "bt601"  # 'bt601' | 'bt709'
+    colour_source: str = "default"  # where range/matrix came from: 'tag', 'rig' or 'default'
+    container: str = ""  # the container format FFmpeg found ('avi', 'mov,mp4,...', 'mpegts')
+
+    @property
+    def colour(self) -> VideoColour:
+        return VideoColour(self.colour_range, self.colour_matrix, self.colour_source)
 
 
 @dataclass
@@ -43,46 +60,99 @@ class FrameScan:
     """Per-frame measurements of one video from a reduced-size decode."""
 
     info: VideoInfo
-    brightness: NDArray[np.float64]  # mean 8-bit luma in the region of interest
+    brightness: NDArray[np.float64]  # mean full-range 8-bit luma in the region of interest
     sharpness: NDArray[np.float64]  # variance of the Laplacian of the luma (edge-based blur metric)
     saturated: NDArray[np.float64]  # fraction of ROI pixels at >= 250
     scale: int = 1  # reduction factor of the scan
+    times: NDArray[np.float64] | None = None  # presentation time of each frame from the first, s
+    # stored luma: 0.1 and 99.9 percentiles, share outside 16–235, share at its ends (16–17, 234–235)
+    luma_range: tuple[float, ...] = (0.0, 255.0, 1.0, 0.0)
+    pts: NDArray[np.int64] | None = None  # each frame's timestamp in the stream's time base (seeking)
+    keyframes: NDArray[np.bool_] | None = None  # frames a decoder can start from
+    corrupt: NDArray[np.int64] | None = None  # frames whose data the decoder found damaged (not used)
+    outliers: NDArray[np.int64] | None = None  # frames far from both neighbours, which agree (see outlier_frames)
 
     @property
     def n_frames(self) -> int:
         return int(self.brightness.shape[0])
 
+    @property
+    def variable(self) -> bool:
+        """Whether the frames' timestamps step unevenly (:func:`variable_rate`)."""
+        t = self.times
+        return bool(t is not None and len(t) == self.n_frames and self.n_frames >= 3 and variable_rate(t))
+
+    def position(self, frames: ArrayLike) -> NDArray[np.float64]:
+        """:attr:`positions` of the given frame indices (the indices themselves at a constant rate)."""
+        k = np.asarray(frames)
+        return self.positions[k.astype(np.int64)] if self.variable else k.astype(np.float64)
+
+    @property
+    def positions(self) -> NDArray[np.float64]:
+        """Each frame's place in the recording in frames of the mean rate: its time × the mean
+        frame rate, the frame index itself for a constant rate (what the rotation model uses)."""
+        n = self.n_frames
+        t = self.times
+        if t is None or len(t) != n or n < 3 or not variable_rate(t):
+            return np.arange(n, dtype=np.float64)
+        return (t - t[0]) * (n - 1) / (t[-1] - t[0])
+
+    def frame_near(self, position: ArrayLike) -> NDArray[np.int64]:
+        """The frame (index) nearest each fractional ``position`` (see :attr:`positions`)."""
+        p = self.positions
+        q = np.asarray(position, np.float64)
+        i = np.clip(np.searchsorted(p, q), 1, len(p) - 1)
+        return np.where(np.abs(p[i - 1] - q) <= np.abs(p[i] - q), i - 1, i).astype(np.int64)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"brightness": self.brightness, "sharpness": self.sharpness, "saturated": self.saturated}
+        out = {"brightness": self.brightness, "sharpness": self.sharpness, "saturated": self.saturated}
+        for name in ("times", "pts", "keyframes", "corrupt", "outliers"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
+
+
+def variable_rate(times: ArrayLike) -> bool:
+    """Whether frame times (s) step unevenly: an interval more than 25 % off the median.
+
+    >>> variable_rate(np.arange(10) / 30), variable_rate(np.r_[0, 1, 2, 4, 5, 6] / 30)
+    (False, True)
+    """
+    d = np.diff(np.asarray(times, np.float64))
+    if d.size < 2:
+        return False
+    med = float(np.median(d))
+    return bool(med > 0 and np.max(np.abs(d - med)) > 0.25 * med)
 
 
 def _open(path: str | os.PathLike):
-    import av
+    return open_video(path)[0]
 
-    p = Path(path)
-    if not p.is_file():
-        raise BtfscanError(f"{p}: video not found")
+
+def video_info(path: str | os.PathLike, *, colour_range: str = "auto", colour_matrix: str = "auto") -> VideoInfo:
+    """Container metadata of a video and its first frame: upright size, frame rate, declared
+    frame count, codec, display rotation and the colour range and matrix (the rig's
+    ``colour_range`` / ``colour_matrix`` unless 'auto'; see :func:`resolve_colour`)."""
+    container, st = open_video(path)
     try:
-        container = av.open(str(p))
-    except Exception as exc:  # PyAV raises several error types
-        raise BtfscanError(f"{p}: unreadable video ({type(exc).__name__}: {exc})") from None
-    if not container.streams.video:
-        container.close()
-        raise BtfscanError(f"{p}: the file has no video stream")
-    return container
-
-
-def video_info(path: str | os.PathLike) -> VideoInfo:
-    """Container metadata of a video: size, frame rate, declared frame count, codec."""
-    container = _open(path)
-    try:
-        st = container.streams.video[0]
         cc = st.codec_context
         if cc is None or not cc.width or not cc.height:
             raise BtfscanError(f"{path}: the video stream has no decodable codec or frame size (corrupt header?)")
         rate = st.average_rate or st.base_rate or st.guessed_rate
         fps = float(rate) if rate else 0.0
-        return VideoInfo(str(path), int(cc.width), int(cc.height), fps, int(st.frames or 0), str(cc.name))
+        rotation = 0
+        try:
+            for frame in container.decode(st):
+                rotation = int(round(float(frame.rotation or 0) / 90.0)) * 90 % 360
+                break
+        except Exception as exc:
+            raise BtfscanError(f"{path}: the first frame does not decode ({type(exc).__name__}: {exc})") from None
+        colour = resolve_colour(st, range=colour_range, matrix=colour_matrix, label=str(path))
+        w, h = int(cc.width), int(cc.height)
+        if rotation in (90, 270):
+            w, h = h, w
+        return VideoInfo(str(path), w, h, fps, int(st.frames or 0), str(cc.name), rotation, colour.range,
+                         colour.matrix, colour.source, str(container.format.name))
     finally:
         container.close()
 
@@ -94,18 +164,21 @@ def scan_video(
     reduce: int = 4,
     progress: bool = True,
     label: str | None = None,
+    info: VideoInfo | None = None,
 ) -> FrameScan:
     """Decode every frame at reduced size and measure brightness, sharpness and saturation.
 
-    ``roi`` is (x0, y0, x1, y1) as fractions of the frame (the sample area). For M-JPEG the
-    decoder itself reduces the size (``lowres``), otherwise frames are decoded and downscaled.
-    A video that stops decoding part-way (truncated) raises a :class:`BtfscanError` naming the
-    first frame that could not be read.
+    ``roi`` is (x0, y0, x1, y1) as fractions of the upright frame (the sample area). For M-JPEG
+    the decoder itself reduces the size (``lowres``), otherwise frames are decoded and downscaled.
+    Brightness is full-range luma (the stream's range undone), and each frame's time comes from
+    its timestamp. A video that stops decoding part-way (truncated) raises a :class:`BtfscanError`
+    naming the first frame that could not be read. ``info``: the video's :func:`video_info`
+    (read here if not given).
     """
-    info = video_info(path)
+    info = info or video_info(path)
+    colour = info.colour
     container = _open(path)
     st = container.streams.video[0]
-    st.thread_type = "AUTO"
     lowres = {1: 0, 2: 1, 4: 2, 8: 3}.get(int(reduce), 0)
     decoder_reduces = info.codec in _LOWRES_CODECS and lowres > 0
     if decoder_reduces:
@@ -113,20 +186,44 @@ def scan_video(
     bright: list[float] = []
     sharp: list[float] = []
     sat: list[float] = []
+    times: list[float] = []
+    pts: list[int] = []
+    keys: list[bool] = []
+    hist = np.zeros(256, np.int64)
+    corrupt: list[int] = []
+    step: list[float] = []  # mean |ROI change| from the previous frame
+    skip: list[float] = []  # ... from the frame before it
+    last: list[NDArray[np.float32]] = []
     bar = tqdm(total=info.n_frames or None, desc=f"scan {label or Path(path).name}", unit="frame",
                disable=None if progress else True, leave=False)
     try:
-        for frame in container.decode(st):
-            g = frame.to_ndarray(format="gray")
+        for frame, damaged in _scan_decode(container, st, corrupt):
+            y = frame_luma(frame)
             if not decoder_reduces and reduce > 1:
-                g = cv2.resize(g, (g.shape[1] // reduce, g.shape[0] // reduce), interpolation=cv2.INTER_AREA)
+                y = cv2.resize(y, (y.shape[1] // reduce, y.shape[0] // reduce), interpolation=cv2.INTER_AREA)
+            y = rotate(y, info.rotation)
+            if len(bright) % 8 == 0:  # the stored luma's spread, for the range check
+                hist += np.bincount(y[::2, ::2].ravel(), minlength=256)
+            g = colour.luma_full(y) if colour.range == "limited" else y
             h, w = g.shape
             r = g[int(roi[1] * h): max(int(roi[3] * h), int(roi[1] * h) + 3),
                   int(roi[0] * w): max(int(roi[2] * w), int(roi[0] * w) + 3)]
             bright.append(float(r.mean()))
+            rf = np.asarray(r, np.float32)
+            same = bool(last) and last[-1].shape == rf.shape
+            step.append(float(np.mean(np.abs(rf - last[-1]))) if same else np.nan)
+            skip.append(float(np.mean(np.abs(rf - last[0]))) if same and len(last) == 2 else np.nan)
+            last = [*last[-1:], rf]
             lap = cv2.Laplacian(r, cv2.CV_32F, ksize=3)
             sharp.append(float(lap.var()))
             sat.append(float(np.count_nonzero(r >= 250)) / r.size)
+            t = frame.time
+            times.append(float(t) if t is not None else np.nan)
+            pts.append(-1 if frame.pts is None else int(frame.pts))
+            keys.append(bool(frame.key_frame))
+            if damaged is not None:  # the lenient decoder's frame carries no timing: the packet's
+                times[-1] = float(damaged.pts * st.time_base) if damaged.pts is not None and st.time_base else np.nan
+                pts[-1], keys[-1] = (-1 if damaged.pts is None else int(damaged.pts)), True
             bar.update(1)
     except BtfscanError:
         raise
@@ -144,7 +241,114 @@ def scan_video(
         raise BtfscanError(
             f"{path}: only {len(bright)} of the {info.n_frames} declared frames decode (truncated video?)"
         )
-    return FrameScan(info, np.array(bright), np.array(sharp), np.array(sat), scale=int(reduce))
+    if len(corrupt) > len(bright) // 2:
+        raise BtfscanError(f"{path}: {len(corrupt)} of {len(bright)} frames hold damaged data (first: frame "
+                           f"{corrupt[0]}); the video is corrupt, copy it from the camera again")
+    t = np.asarray(times)
+    t = None if not np.all(np.isfinite(t)) else t - t[0]
+    cdf = np.cumsum(hist) / max(int(hist.sum()), 1)
+    lo, hi = float(np.searchsorted(cdf, 0.001)), float(np.searchsorted(cdf, 0.999))
+    total = max(int(hist.sum()), 1)
+    outside = float((hist[:16].sum() + hist[236:].sum()) / total)
+    edge = float((hist[16:18].sum() + hist[234:236].sum()) / total)  # piled up at limited range's ends
+    pa = np.asarray(pts, np.int64)
+    seekable = bool(np.all(pa >= 0) and np.all(np.diff(pa) > 0))  # distinct increasing timestamps
+    return FrameScan(info, np.array(bright), np.array(sharp), np.array(sat), scale=int(reduce), times=t,
+                     luma_range=(lo, hi, outside, edge), pts=pa if seekable else None,
+                     keyframes=np.asarray(keys, bool) if seekable else None,
+                     corrupt=np.asarray(corrupt, np.int64),
+                     outliers=np.setdiff1d(outlier_frames(step, skip), corrupt).astype(np.int64))
+
+
+#: a frame is an outlier when it differs from both neighbours this many times more than they
+#: differ from each other (and than the video's median frame-to-frame change) ...
+OUTLIER_RATIO = 4.0
+#: ... and by more than this many luma levels on average over the region of interest
+OUTLIER_LEVELS = 8.0
+
+
+def outlier_frames(step: ArrayLike, skip: ArrayLike) -> NDArray[np.int64]:
+    """Frames that differ from both neighbours far more than the neighbours differ from each
+    other: a damaged frame the decoder concealed without an error, or a flash. ``step[k]`` is
+    the mean absolute change of the region of interest from frame k−1 to k, ``skip[k]`` from
+    k−2 to k (NaN where undefined). A rotating sample changes smoothly from frame to frame, so
+    one frame off its neighbours by :data:`OUTLIER_RATIO` × (their own difference, the median
+    step) and more than :data:`OUTLIER_LEVELS` is not a measurement.
+
+    >>> step = [np.nan, 1, 1, 30, 31, 1, 1]; skip = [np.nan, np.nan, 2, 30, 2, 31, 2]
+    >>> outlier_frames(step, skip).tolist()
+    [3]
+    """
+    a = np.asarray(step, np.float64)
+    c = np.asarray(skip, np.float64)
+    if a.size < 3:
+        return np.zeros(0, np.int64)
+    med = float(np.nanmedian(a[1:])) if np.isfinite(a[1:]).any() else 0.0
+    j = np.arange(1, a.size - 1)
+    off = np.minimum(a[j], a[j + 1])  # frame j against j-1 and against j+1
+    base = np.fmax(c[j + 1], med)  # j+1 against j-1, and the usual step
+    with np.errstate(invalid="ignore"):
+        hit = (off > OUTLIER_RATIO * base) & (off > OUTLIER_LEVELS)
+    return j[hit].astype(np.int64)
+
+
+def _scan_decode(container, st, corrupt: list[int]) -> Iterator[tuple[object, object | None]]:
+    """``(frame, damaged packet or None)`` of every frame of the scan. An intra-only stream
+    (M-JPEG) is decoded packet by packet with FFmpeg's error detection on (``err_detect=explode``):
+    a frame whose data is damaged — which the decoder would otherwise conceal silently, a wrong
+    image among good ones — is decoded again by a lenient decoder (the frame count and timing stay
+    right), returned with its packet and its index appended to ``corrupt``. Other streams are
+    decoded as they come (threads on)."""
+    if st.codec_context.name not in _INTRA_CODECS:
+        st.thread_type = "AUTO"
+        for fr in container.decode(st):
+            yield fr, None
+        return
+    opts = dict(st.codec_context.options or {})
+    st.codec_context.options = {**opts, "err_detect": "explode"}
+    lenient = None
+    n = 0  # frames returned so far: the index of the next one
+    for pkt in container.demux(st):
+        if pkt.size == 0:
+            continue
+        try:
+            frames, damaged = st.codec_context.decode(pkt), None
+        except Exception:
+            if lenient is None:
+                import av
+
+                lenient = av.CodecContext.create(st.codec_context.name, "r")
+                lenient.options = opts
+            frames, damaged = lenient.decode(pkt), pkt
+            if frames:
+                corrupt.append(n)
+        for fr in frames[:1]:
+            yield fr, damaged
+            n += 1
+
+
+def range_warnings(scan: FrameScan, label: str) -> list[str]:
+    """A warning when a video's luma contradicts its colour range (``docs/errors.md``): read as
+    full range, its stored luma never leaves 16–235 yet piles up at those ends (black and
+    clipped highlights where a limited-range camera puts them); read as limited range, more
+    than 2 % of it lies outside 16–235 (a full-range stream's blacks and highlights).
+
+    >>> info = VideoInfo("v.mp4", 64, 48, 30.0, 60, "h264", colour_range="full", colour_source="tag/tag")
+    >>> b = np.full(60, 100.0)
+    >>> range_warnings(FrameScan(info, b, b, 0 * b, luma_range=(16, 235, 0.0, 0.01)), "v")[0][:43]
+    'v: the video is read as full range (tag) bu'
+    """
+    info = scan.info
+    lo, hi, outside, edge = (tuple(scan.luma_range) + (0.0,))[:4]
+    fix = "set camera.range in rig.toml if the stream's tag is wrong"
+    how = info.colour_source.split("/")[0]
+    if info.colour_range == "full" and scan.n_frames >= 30 and outside == 0.0 and edge >= 1e-4:
+        return [f"{label}: the video is read as full range ({how}) but its luma never leaves 16–235 and "
+                f"gathers at those ends ({lo:.0f}–{hi:.0f}); it looks like limited range: {fix}"]
+    if info.colour_range == "limited" and outside > 0.02:
+        return [f"{label}: the video is read as limited range ({how}) but {100 * outside:.0f} % of its luma "
+                f"lies outside 16–235; it looks like full range: {fix}"]
+    return []
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,8 +444,12 @@ class FrameSelection:
 
 
 def usable_frames(scan: FrameScan, *, dark: float = 3.0, saturated: float = 0.5) -> NDArray[np.bool_]:
-    """Frames that are neither (almost) black nor mostly saturated in the region of interest."""
-    return (scan.brightness >= dark) & (scan.saturated <= saturated)
+    """Frames that are neither (almost) black nor mostly saturated in the region of interest,
+    nor damaged (:attr:`FrameScan.corrupt`)."""
+    ok = (scan.brightness >= dark) & (scan.saturated <= saturated)
+    if scan.corrupt is not None and len(scan.corrupt):
+        ok[np.asarray(scan.corrupt, np.int64)[(scan.corrupt >= 0) & (scan.corrupt < len(ok))]] = False
+    return ok
 
 
 def select_frames(
@@ -300,19 +508,22 @@ def select_frames(
     spec: list[int] = []
     for i in bright:
         for s in (-1, 1):
-            j = int(round(i + s * off))
+            j = int(scan.frame_near(scan.position(i) + s * off)) if scan.variable else int(round(i + s * off))
             if j == i:
                 j = i + s
             j = int(np.clip(j, 0, n - 1))
             spec.append(j)
     for i in bright:
-        chosen.append(i), roles.append("bright"), targets.append(float(rotation.azimuth(i)))
+        chosen.append(i), roles.append("bright"), targets.append(float(rotation.azimuth(scan.position(i))))
     for j in spec:
-        chosen.append(j), roles.append("specular"), targets.append(float(rotation.azimuth(j)))
+        chosen.append(j), roles.append("specular"), targets.append(float(rotation.azimuth(scan.position(j))))
     taken = set(chosen)
     # --- grid frames
     grid_phi = np.arange(0.0, 360.0 - 1e-9, step_deg)
-    centre = np.rint(rotation.frame_of(grid_phi, n_frames=n)).astype(np.int64)
+    if scan.variable:  # a variable frame rate: the frame nearest in time
+        centre = scan.frame_near(rotation.frame_of(grid_phi, n_frames=n))
+    else:
+        centre = np.rint(rotation.frame_of(grid_phi, n_frames=n)).astype(np.int64)
     for phi, c in zip(grid_phi, centre):
         c = int(min(c, n - 1))
         lo, hi = max(0, c - window), min(n, c + window + 1)
@@ -338,7 +549,7 @@ def select_frames(
 
 def grid_window(
     rotation: RotationModel, phi: float, half_width_deg: float, *, n_frames: int,
-    usable: NDArray[np.bool_] | None = None,
+    usable: NDArray[np.bool_] | None = None, positions: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Frames around the moment the camera passes azimuth ``phi`` and their weights (see
     :func:`window_weights`): the linear interpolation between the two bracketing frames for a
@@ -349,6 +560,8 @@ def grid_window(
     The video covers about one turn: the window is taken from the pass with the most frames in
     it, and completed from the other pass where the video's start or end cuts it (a window at
     the start azimuth lies partly at the end of the video); frames not ``usable`` are left out.
+    ``positions``: each frame's place in frames of the mean rate where the frame rate varies
+    (:attr:`FrameScan.positions`); the frame indices otherwise.
 
     >>> f, w = grid_window(RotationModel(0.0, 0.4), 15.0, 0.8, n_frames=900)
     >>> f.tolist(), np.round(w, 3).tolist()
@@ -358,11 +571,14 @@ def grid_window(
     c0 = float(rotation.frame_of(phi, n_frames=n_frames))
     passes = []
     for c in (c0, c0 - rotation.frames_per_turn, c0 + rotation.frames_per_turn):
-        f = np.arange(int(np.floor(c - h)) + 1, int(np.ceil(c + h)))
-        f = f[(f >= 0) & (f < n_frames)]
+        if positions is not None:  # a variable frame rate: frames by their place in time
+            f = np.flatnonzero(np.abs(positions[:n_frames] - c) < h)
+        else:
+            f = np.arange(int(np.floor(c - h)) + 1, int(np.ceil(c + h)))
+            f = f[(f >= 0) & (f < n_frames)]
         if usable is not None:
             f = f[usable[f]]
-        d = f - c
+        d = (positions[f] if positions is not None else f) - c
         keep = window_weights(d, h) > 1e-9
         passes.append((f[keep], d[keep]))
     passes.sort(key=lambda p: -p[0].size)
@@ -407,55 +623,154 @@ def window_weights(offset: ArrayLike, half_width: float) -> NDArray[np.float64]:
 
 
 def iter_frames(
-    path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None
+    path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None,
+    info: VideoInfo | None = None, scan: FrameScan | None = None,
 ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
     """Yield ``(index, uint8 (H, W, 3) RGB)`` for the given frame indices at full resolution, in
-    file order, one frame in memory at a time. For intra-only codecs (M-JPEG) only the wanted
-    packets are decoded. Raises :class:`BtfscanError` naming the frames that could not be read."""
-    wanted = set(int(k) for k in np.asarray(frames, dtype=np.int64).ravel())
-    if not wanted:
+    file order, one frame in memory at a time: upright (the display rotation applied) and in
+    RGB through the video's colour range and matrix (``info``, :func:`video_info`; read here if
+    not given). No frame is decoded that is not needed: for intra-only codecs (M-JPEG) only the
+    wanted packets are decoded; for inter-frame codecs (H.264, HEVC) with the ``scan``'s
+    timestamps and key frames, the decoder starts at the key frame before each wanted frame
+    (skipping the groups of pictures in between) and decodes forward, else from the start.
+    Raises :class:`BtfscanError` naming the frames that could not be read."""
+    want = sorted(set(int(k) for k in np.asarray(frames, dtype=np.int64).ravel()))
+    if not want:
         return
-    last = max(wanted)
+    info = info or (scan.info if scan is not None else video_info(path))
+    colour, rotation = info.colour, info.rotation
     container = _open(path)
     st = container.streams.video[0]
     intra = st.codec_context.name in _INTRA_CODECS
+    seek = (not intra and scan is not None and scan.pts is not None and scan.keyframes is not None
+            and len(scan.pts) == scan.n_frames)
+    if not intra:
+        st.thread_type = "AUTO"
     seen: set[int] = set()
-    bar = tqdm(total=len(wanted), desc=f"decode {label or Path(path).name}", unit="frame",
+    bar = tqdm(total=len(want), desc=f"decode {label or Path(path).name}", unit="frame",
                disable=None if progress else True, leave=False)
-    idx = 0
     try:
-        source = container.demux(st) if intra else container.decode(st)
-        while idx <= last:
+        if intra:
+            source = _intra_frames(container, st, want, path)
+        elif seek:
+            source = _seek_frames(container, st, want, scan, path)
+        else:
+            source = _sequential_frames(container, st, want, path)
+        for idx, fr in source:
             try:
-                item = next(source)
-            except StopIteration:
-                break
+                arr = frame_rgb(fr, colour, rotation=rotation)
             except Exception as exc:
                 raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
-            if intra and item.size == 0:
-                continue
-            if idx in wanted:
-                try:
-                    decoded = st.codec_context.decode(item) if intra else [item]
-                    for fr in decoded:
-                        arr = fr.to_ndarray(format="rgb24")
-                except Exception as exc:
-                    raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
-                if decoded:
-                    seen.add(idx)
-                    bar.update(1)
-                    yield idx, arr
-            idx += 1
+            seen.add(idx)
+            bar.update(1)
+            yield idx, arr
     finally:
         bar.close()
         container.close()
-    missing = sorted(wanted - seen)
+    missing = sorted(set(want) - seen)
     if missing:
-        raise BtfscanError(f"{path}: frames {missing[:5]} could not be decoded (the video has {idx} frames)")
+        n = scan.n_frames if scan is not None else "fewer"
+        raise BtfscanError(f"{path}: frames {missing[:5]} could not be decoded (the video has {n} frames)")
+
+
+def _decode_error(path, idx, exc) -> BtfscanError:
+    return BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})")
+
+
+def _intra_frames(container, st, want: list[int], path):
+    """(index, frame) of the wanted frames of an intra-only stream, decoding only their packets."""
+    wanted, last, idx = set(want), want[-1], 0
+    packets = container.demux(st)
+    while idx <= last:
+        try:
+            pkt = next(packets)
+        except StopIteration:
+            return
+        except Exception as exc:
+            raise _decode_error(path, idx, exc) from None
+        if pkt.size == 0:
+            continue
+        if idx in wanted:
+            try:
+                decoded = st.codec_context.decode(pkt)
+            except Exception as exc:
+                raise _decode_error(path, idx, exc) from None
+            for fr in decoded[:1]:
+                yield idx, fr
+        idx += 1
+
+
+def _sequential_frames(container, st, want: list[int], path):
+    """(index, frame) of the wanted frames, decoding from the start of the stream."""
+    wanted, last, idx = set(want), want[-1], 0
+    frames = container.decode(st)
+    while idx <= last:
+        try:
+            fr = next(frames)
+        except StopIteration:
+            return
+        except Exception as exc:
+            raise _decode_error(path, idx, exc) from None
+        if idx in wanted:
+            yield idx, fr
+        idx += 1
+
+
+def _seek_frames(container, st, want: list[int], scan: FrameScan, path):
+    """(index, frame) of the wanted frames of an inter-frame stream: for each wanted frame that
+    lies beyond the next key frame the decoder would reach, seek to the last key frame before it
+    and decode forward; frames are told apart by their timestamps (from the scan). A container
+    whose seeks land late (MPEG-TS) is sought again from earlier key frames, the start last."""
+    pts, keys = scan.pts, scan.keyframes
+    index_of = {int(p): i for i, p in enumerate(pts)}
+    key_idx = np.flatnonzero(keys)
+    if key_idx.size == 0 or key_idx[0] != 0:
+        key_idx = np.r_[0, key_idx]
+
+    def frames_from(k: int):
+        """A decoder positioned at or before frame k, and the first (index, frame) it returns."""
+        for kf in key_idx[: np.searchsorted(key_idx, k, side="right")][::-1][:3].tolist() + [0]:
+            container.seek(int(pts[kf]) if kf else 0, stream=st, backward=True, any_frame=False)
+            dec = container.decode(st)
+            for fr in dec:
+                i = index_of.get(-1 if fr.pts is None else int(fr.pts))
+                if i is not None:
+                    if i <= k or kf == 0:
+                        return dec, (i, fr)
+                    break
+        raise BtfscanError(f"{path}: frame {k} cannot be reached by seeking or from the start")
+
+    pos = None  # index of the next frame the decoder will return
+    frames, first = None, None
+    for k in want:
+        kf = int(key_idx[np.searchsorted(key_idx, k, side="right") - 1])
+        # a seek restarts the decoder: worth it only to skip more than a few frames
+        if pos is None or pos > k or kf - pos > _SEEK_FRAMES:
+            frames, first = frames_from(k)
+        while True:
+            if first is not None:
+                (i, fr), first = first, None
+            else:
+                try:
+                    fr = next(frames)
+                except StopIteration:
+                    return
+                except Exception as exc:
+                    raise _decode_error(path, k, exc) from None
+                i = index_of.get(-1 if fr.pts is None else int(fr.pts))
+                if i is None:
+                    continue  # a frame the scan did not see
+            pos = i + 1
+            if i == k:
+                yield k, fr
+                break
+            if i > k:
+                return
 
 
 def decode_frames(
-    path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None
+    path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None,
+    info: VideoInfo | None = None, scan: FrameScan | None = None,
 ) -> NDArray[np.uint8]:
     """Decode the given frame indices at full resolution: uint8 (n, H, W, 3) RGB, in the order given.
 
@@ -464,7 +779,7 @@ def decode_frames(
     want = np.asarray(frames, dtype=np.int64)
     if want.size == 0:
         return np.zeros((0, 0, 0, 3), np.uint8)
-    got = dict(iter_frames(path, want, progress=progress, label=label))
+    got = dict(iter_frames(path, want, progress=progress, label=label, info=info, scan=scan))
     shape = got[int(want[0])].shape
     odd = next((int(k) for k in want if got[int(k)].shape != shape), None)
     if odd is not None:

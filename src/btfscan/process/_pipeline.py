@@ -33,6 +33,7 @@ from btfscan import __version__
 from btfscan._errors import BtfscanError
 from btfscan.process._cache import StageCache
 from btfscan.process._calib import CameraModel, Undistorter
+from btfscan.process._lights import light_stage
 from btfscan.process._select import select_stage
 from btfscan.process._settings import WARP_INTERPOLATION, ProcessSettings, search_window
 from btfscan.process._slice import FrameRegistrar, RegisteredSlice, slice_stage
@@ -122,7 +123,8 @@ def _run_slices(fn, items: list, workers: int, desc: str, progress: bool) -> lis
 
 def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice], *, cam: CameraModel,
                 plane: PlaneFit, colour: ColourFit, flat: FlatFields, n_px: int, pitch_mm: float,
-                settings: ProcessSettings, timer: _Timer, t_all: float, overwrite: bool) -> Path:
+                settings: ProcessSettings, timer: _Timer, t_all: float, overwrite: bool, lights=None,
+                light_warnings: list[str] = ()) -> Path:
     """Write the slice set (atomic): the colour-corrected, flattened images, their directions and
     the per-image record (frame index, measured directions, exposure factor, poses, flat field)."""
     from btfscan.io import create_imageset
@@ -138,7 +140,9 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
             "flat_field_span_pct": None if span is None else {"median": float(np.median(span)),
                                                                "max": float(span.max())},
             "rotation": {r.entry.name: r.rotation for r in slices},
-            "warnings": [w for r in slices for w in r.warnings] + colour.warnings, "stage_times_s": timer.times}
+            "lights": lights.to_dict() if lights is not None else None,
+            "warnings": list(light_warnings) + [w for r in slices for w in r.warnings] + colour.warnings,
+            "stage_times_s": timer.times}
     with create_imageset(out, directions=dirs, height=n_px, width=n_px, kind="slices", sampling="slices",
                          dtype=settings.dtype, pixel_pitch_mm=pitch_mm, provenance=prov, slice_index=sidx,
                          slices=inputs.specs, overwrite=overwrite) as w:
@@ -212,12 +216,14 @@ def process_capture(
     with timer.stage("calibrate"):
         cam = calibrate_stage(inputs, cache, progress=progress)
         und = Undistorter(cam)
+    with timer.stage("lights"):  # the LEDs' directions from the light calibration recording (docs/lights.md)
+        lights, light_warnings = light_stage(inputs, cam, cache)
     # scan + select per slice (slices in parallel: decoding and OpenCV release the GIL)
     selections = per_slice(partial(select_stage, rig=inputs.rig, cam=cam, und=und, layout=inputs.layout,
                                    cache=cache, settings=settings), inputs.entries, desc="slices: scan+select")
     with timer.stage("plane"):
         plane = plane_stage(inputs, selections, cam, cache, settings)
-    registrar = FrameRegistrar(inputs.rig, inputs.chart, inputs.black, cam, plane.plane, settings)
+    registrar = FrameRegistrar(inputs.rig, inputs.chart, inputs.black, cam, plane.plane, settings, lights=lights)
     stage = partial(slice_stage, inputs=inputs, plane=plane, registrar=registrar, cam=cam, und=und, cache=cache,
                     settings=settings)
     slices = per_slice(lambda s, p: (stage(s, p), None), selections, desc="slices: register+compensate",
@@ -227,7 +233,8 @@ def process_capture(
     with timer.stage("flatten"):
         flat = flatten_stage(slices, colour, n_px=registrar.n_px, pitch_mm=registrar.pitch, settings=settings)
     path = write_stage(out, inputs, slices, cam=cam, plane=plane, colour=colour, flat=flat, n_px=registrar.n_px,
-                       pitch_mm=registrar.pitch, settings=settings, timer=timer, t_all=t_all, overwrite=overwrite)
+                       pitch_mm=registrar.pitch, settings=settings, timer=timer, t_all=t_all, overwrite=overwrite,
+                       lights=lights, light_warnings=light_warnings)
     if report is not None:
         from btfscan.process._report import write_report
 
@@ -236,5 +243,6 @@ def process_capture(
                          colour_matrix=colour.matrix, chart_measured=colour.measured,
                          chart_reference=colour.reference, delta_e_before=colour.delta_e_before,
                          delta_e_after=colour.delta_e_after, times=timer.times, layout=inputs.layout,
-                         undistorter=und, flat_span_pct=flat.span_pct, overwrite=overwrite)
+                         undistorter=und, flat_span_pct=flat.span_pct, lights=lights,
+                         light_warnings=light_warnings, overwrite=overwrite)
     return path

@@ -19,6 +19,7 @@ import functools
 from dataclasses import asdict, dataclass
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage, optimize
@@ -449,6 +450,26 @@ def warp(image: NDArray, pmap: NDArray, *, interpolation: int = cv2.INTER_LINEAR
     return cv2.remap(image, pmap[..., 0], pmap[..., 1], interpolation, borderMode=cv2.BORDER_REFLECT)
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _project_planes(A, r3, z, dc, cam, out):  # pragma: no cover - compiled
+    """OpenCV's projection (k1 k2 p1 p2 k3) of the points A[f, p] + z[p]·r3[f] (camera frame)
+    of every frame f into ``out[f, p]`` (pixels): the plane fit's maps, all frames at once."""
+    k1, k2, p1, p2, k3 = dc[0], dc[1], dc[2], dc[3], dc[4]
+    fx, fy, cx, cy, skew = cam[0], cam[1], cam[2], cam[3], cam[4]
+    for f in range(A.shape[0]):
+        for p in range(A.shape[1]):
+            X = A[f, p, 0] + z[p] * r3[f, 0]
+            Y = A[f, p, 1] + z[p] * r3[f, 1]
+            Z = A[f, p, 2] + z[p] * r3[f, 2]
+            xn, yn = X / Z, Y / Z
+            r2 = xn * xn + yn * yn
+            rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = xn * rad + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+            yd = yn * rad + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+            out[f, p, 0] = fx * xd + skew * yd + cx
+            out[f, p, 1] = fy * yd + cy
+
+
 def pca_residual(stack: NDArray, k: int) -> float:
     """Fraction of the energy of the normalised stack (n, P) not captured by ``k`` components.
 
@@ -505,13 +526,34 @@ def fit_sample_plane(
     dist_arr = None if dist is None else np.asarray(dist, np.float64)
     n_eval = [0]
 
+    # camera coordinates of the grid at z = 0 and the camera's z axis per frame: a plane's points
+    # are A + z·r3, projected with OpenCV's model (k1 k2 p1 p2 k3) for all frames at once
+    Rs = np.stack([cv2.Rodrigues(r)[0] for r in rs]) if rs else np.zeros((0, 3, 3))
+    g0 = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=-1)
+    A = np.einsum("fij,pj->fpi", Rs, g0) + np.stack(ts).reshape(-1, 1, 3) if rs else np.zeros((0, g0.shape[0], 3))
+    r3 = Rs[:, :, 2]
+    dc = np.zeros(5) if dist_arr is None else dist_arr.ravel()
+    vector_ok = dc.size <= 5 or not np.any(dc[5:])
+    dc = np.r_[dc, np.zeros(5)][:5]
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0  # OpenCV's projection ignores K's skew
+
+    cam = np.array([fx, fy, cx, cy, skew], np.float64)
+
+    def project_all(z: NDArray) -> NDArray:
+        out = np.empty((A.shape[0], A.shape[1], 2), np.float32)
+        _project_planes(A, r3, np.ascontiguousarray(z.ravel(), np.float64), dc, cam, out)
+        return out
+
     def stack_for(p: NDArray) -> NDArray:
         z = -p[0] + p[1] * x + p[2] * y
-        pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
         out = np.empty((len(frames), size * size), np.float32)
-        for i, (f, r, t) in enumerate(zip(frames, rs, ts)):
-            img, _ = cv2.projectPoints(pts, r, t, K, dist_arr)
-            m = img.reshape(size, size, 2).astype(np.float32)
+        if vector_ok:
+            maps = project_all(z)
+        else:
+            pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+            maps = [cv2.projectPoints(pts, r, t, K, dist_arr)[0].astype(np.float32) for r, t in zip(rs, ts)]
+        for i, f in enumerate(frames):
+            m = maps[i].reshape(size, size, 2)
             out[i] = cv2.remap(f, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel()
         return out
 

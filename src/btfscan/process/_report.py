@@ -25,7 +25,7 @@ def _png(path: Path, rgb_float_or_u8: np.ndarray, *, width: int | None = None) -
 
 def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix, chart_measured, chart_reference,
                  delta_e_before, delta_e_after, times, layout, undistorter, flat_span_pct=None,
-                 overwrite: bool = False) -> Path:
+                 lights=None, light_warnings=(), overwrite: bool = False) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,6 +49,8 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
     parts.append(f"<h2>Camera and sample plane</h2><p>K = {np.round(camera.K, 2).tolist()}, "
                  f"dist = {np.round(camera.dist, 4).tolist()}, RMS reprojection {camera.rms:.3f} px "
                  f"({camera.n_views} views)</p><p>Sample plane: {html.escape(str(plane_fit))}</p>")
+    # the LEDs' directions (docs/lights.md)
+    parts.append(_lights_html(capture, lights, light_warnings))
     # per slice: angles plot, thumbnails, overlay
     for r in results:
         name = r.entry.name
@@ -124,3 +126,28 @@ def write_report(out_dir, *, capture, results, camera, plane_fit, colour_matrix,
     parts.append(f"<p>rows: reference, measured, calibrated<br><img src='{_png(out / 'chart.png', big)}'></p>")
     (out / "index.html").write_text("\n".join(parts), encoding="utf-8")
     return commit_output(out, final, force=overwrite, kind="report") / "index.html"
+
+
+def _lights_html(capture, lights, warnings) -> str:
+    """The light calibration's estimate against the rig file's nominal LEDs (docs/lights.md)."""
+    g = capture.rig.gantry
+    out = ["<h2>Light directions</h2>"]
+    for w in warnings:
+        out.append(f"<p style='color:#a40'>{html.escape(w)}</p>")
+    if lights is None:
+        out.append(f"<p>Nominal: LED elevations {list(g.light_elevations_deg)}°, arm offset α = "
+                   f"{g.arm_offset_deg:g}°.</p>")
+        return "".join(out)
+    out.append(f"<p>Measured from {lights.stills[0]} + {lights.stills[1]} stills of the light calibration recording "
+               f"({html.escape(lights.source)}); ± one standard error. Ball centre "
+               f"{np.round(lights.ball_centre_mm, 3).tolist()} mm (± {lights.ball_centre_se_mm:.3f}).</p>"
+               "<table><tr><th>LED</th><th>nominal elevation °</th><th>measured °</th><th>azimuth at φv = 0 °"
+               "</th><th>δ on the arm °</th><th>highlight residual px</th></tr>")
+    for k in (0, 1):
+        out.append(f"<tr><td>L{k + 1}</td><td>{g.light_elevations_deg[k]:g}</td>"
+                   f"<td>{lights.elevations_deg[k]:.3f} ± {lights.elevation_se_deg[k]:.3f}</td>"
+                   f"<td>{lights.azimuth_offsets_deg[k]:.3f} ± {lights.azimuth_se_deg[k]:.3f}</td>"
+                   f"<td>{lights.led_azimuth_offsets_deg[k]:+.3f}</td><td>{lights.residual_rms_px[k]:.3f}</td></tr>")
+    out.append(f"</table><p>Arm offset α = {lights.arm_offset_deg:.3f} ± {lights.arm_offset_se_deg:.3f}° "
+               f"(rig file: {g.arm_offset_deg:g}°).</p>")
+    return "".join(out)

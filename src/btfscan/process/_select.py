@@ -28,7 +28,9 @@ from btfscan.process._frames import (
     VideoInfo,
     fit_rotation,
     iter_frames,
+    range_warnings,
     scan_video,
+    video_info,
     select_frames,
 )
 from btfscan.process._register import BoardLayout, camera_centre, detect_border, solve_pose
@@ -95,10 +97,12 @@ def frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None
     return FrameGeometry(int(k), corners, rvec, tvec, phi)
 
 
-def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None) -> dict[int, FrameGeometry | str]:
-    """:func:`frame_geometry` of each of ``frames`` of the video at ``path``."""
+def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None, scan=None
+                    ) -> dict[int, FrameGeometry | str]:
+    """:func:`frame_geometry` of each of ``frames`` of the video at ``path`` (``scan``: its
+    :class:`FrameScan`, whose colour, rotation and timestamps the decoder uses)."""
     return {int(k): frame_geometry(img, int(k), cam, und, layout, label, predict)
-            for k, img in iter_frames(path, frames, progress=progress, label=label)}
+            for k, img in iter_frames(path, frames, progress=progress, label=label, scan=scan)}
 
 
 def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: ProcessSettings, label: str):
@@ -130,12 +134,24 @@ CLIPPED_WARN = 0.02
 
 def capture_warnings(scan: FrameScan, geo: dict, label: str) -> list[str]:
     """Named warnings of a slice that processing can use but measures badly: a border lost in most
-    of the measured frames, a video overexposed throughout (``docs/errors.md``, "Warnings")."""
+    of the measured frames, a video overexposed throughout, frames whose data is damaged
+    (``docs/errors.md``, "Warnings")."""
     out = []
+    bad = [] if scan.corrupt is None else [int(k) for k in scan.corrupt]
+    if bad:
+        shown = ", ".join(map(str, bad[:8])) + (", …" if len(bad) > 8 else "")
+        out.append(f"{label}: {len(bad)} frame(s) hold damaged data (frame {shown}; the decoder would conceal "
+                   "it silently); they are not used (copy the video from the camera again)")
+    odd = [] if scan.outliers is None else [int(k) for k in scan.outliers]
+    if odd:
+        shown = ", ".join(map(str, odd[:8])) + (", …" if len(odd) > 8 else "")
+        out.append(f"{label}: {len(odd)} frame(s) differ from both neighbours far more than the neighbours "
+                   f"differ from each other (frame {shown}): damaged data the decoder concealed, or a flash?")
     lost = sum(isinstance(g, str) for g in geo.values())
     if geo and lost > len(geo) / 2:
         out.append(f"{label}: the border was found in only {len(geo) - lost} of {len(geo)} measured frames; "
                    "the slice's geometry rests on few frames (keep the whole board in view and in focus)")
+    out += range_warnings(scan, label)
     clipped = float(np.median(scan.saturated)) if len(scan.saturated) else 0.0
     if clipped > CLIPPED_WARN:
         out.append(f"{label}: {100 * clipped:.0f} % of the sample's pixels are clipped in the median frame; "
@@ -155,18 +171,18 @@ def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings,
                                 n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg,
                                 dark=settings.dark, saturated=settings.saturated, label=label)
         new = [int(f) for f in sel.frames if int(f) not in geo]
-        predict = (lambda k, _rot=rot: float(_rot.azimuth(k)))
-        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict))
+        predict = (lambda k, _rot=rot: float(_rot.azimuth(scan.position(k))))
+        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict, scan))
         for _ in range(4):
             sel, need = _replace_failed(sel, geo, scan, settings, label)
             if not need:
                 break
             geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress,
-                                       predict))
+                                       predict, scan))
         good = [g for g in geo.values() if not isinstance(g, str)]
         if len(good) < 3:
             raise BtfscanError(f"{label}: the border was found in only {len(good)} frames")
-        rot = fit_rotation([g.frame for g in good], [g.phi_v_board for g in good])
+        rot = fit_rotation(scan.position([g.frame for g in good]), [g.phi_v_board for g in good])
         if rot.frames_per_turn > scan.n_frames * 1.02:
             raise BtfscanError(f"{label}: the camera turns {360 * scan.n_frames / rot.frames_per_turn:.0f}° "
                                f"during the video; expected a full turn (360°)")
@@ -174,9 +190,10 @@ def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings,
         tol = max(5.0, 3 * abs(rot.deg_per_frame))
         bad = 0
         for g in good:
-            if abs(float(circular_difference(g.phi_v_board, rot.azimuth(g.frame)))) > tol:
+            if abs(float(circular_difference(g.phi_v_board, rot.azimuth(scan.position(g.frame))))) > tol:
                 geo[g.frame] = (f"{label} frame {g.frame}: measured azimuth {g.phi_v_board:.1f}° contradicts the "
-                                f"rotation fitted to the other frames ({float(rot.azimuth(g.frame)):.1f}°)")
+                                f"rotation fitted to the other frames "
+                                f"({float(rot.azimuth(scan.position(g.frame))):.1f}°)")
                 bad += 1
         if _round >= rounds - 1 and bad == 0:
             break
@@ -211,14 +228,21 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
     entry, path = item
     label = f"slice {entry.name} ({path.name})"
     t0 = time.perf_counter()
-    skey = stage_key("scan", files={"video": path}, reduce=settings.scan_reduce)
+    cam_rig = rig.camera
+    skey = stage_key("scan", files={"video": path}, reduce=settings.scan_reduce,
+                     colour=[cam_rig.range, cam_rig.matrix])
     hit = cache.load(skey)
     if hit is None:
-        scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name)
-        cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale})
+        info = video_info(path, colour_range=cam_rig.range, colour_matrix=cam_rig.matrix)
+        scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name, info=info)
+        cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale,
+                                            "luma_range": list(scan.luma_range)})
     else:
         a, m = hit
-        scan = FrameScan(VideoInfo(**m["info"]), a["brightness"], a["sharpness"], a["saturated"], m["scale"])
+        scan = FrameScan(VideoInfo(**m["info"]), a["brightness"], a["sharpness"], a["saturated"], m["scale"],
+                         times=a.get("times"), luma_range=tuple(m.get("luma_range", (0.0, 255.0, 1.0))),
+                         pts=a.get("pts"), keyframes=a.get("keyframes"), corrupt=a.get("corrupt"),
+                         outliers=a.get("outliers"))
     t_scan = time.perf_counter() - t0
     t0 = time.perf_counter()
     selkey = stage_key("select", settings=settings.subset(SELECT_KEYS), scan=skey, camera=cam.to_dict(),

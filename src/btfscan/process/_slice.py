@@ -18,7 +18,7 @@ from btfscan._errors import BtfscanError
 from btfscan.geometry import SliceSpec, circular_difference, wrap_degrees
 from btfscan.process._cache import StageCache, stage_key
 from btfscan.process._calib import CameraModel, Undistorter
-from btfscan.process._directions import light_angles, light_position, point_directions, view_angles
+from btfscan.process._directions import arm_azimuth, light_angles, light_position, point_directions, view_angles
 from btfscan.process._frames import grid_window, iter_frames, usable_frames
 from btfscan.process._photometric import (
     black_ring_points,
@@ -46,8 +46,10 @@ class FrameRegistrar:
     the crop at the texel grid, the frame's directions, the black-reference compensation
     (paper Eq. 1–2) and the chart readings."""
 
-    def __init__(self, rig, chart, black, cam: CameraModel, plane: SamplePlane, settings: ProcessSettings):
+    def __init__(self, rig, chart, black, cam: CameraModel, plane: SamplePlane, settings: ProcessSettings, *,
+                 lights=None):
         self.rig, self.black, self.cam, self.plane, self.settings = rig, black, cam, plane, settings
+        self.lights = lights  # LightEstimate of the light calibration recording, or None: nominal LEDs
         board = rig.board
         self.n_px, self.pitch = board.crop_px, board.crop_pitch_mm
         self.x_mm, self.y_mm = texel_grid_mm(self.n_px, self.pitch)
@@ -102,7 +104,8 @@ class FrameRegistrar:
         np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
         tv, pv = view_angles(rvec, tvec, self.plane)
         C = camera_centre(rvec, tvec)
-        L = light_position(spec, pv, distance_mm=self.rig.gantry.light_distance_mm)
+        L = light_position(spec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0),
+                           distance_mm=self.rig.gantry.light_distance_mm, lights=self.lights)
         ti, pi = light_angles(L, self.plane)
         meas = np.array([ti, pi, tv, pv])
         ipl = ip - off
@@ -181,7 +184,7 @@ def _window_members(s: SliceSelection, targets: np.ndarray, settings: ProcessSet
     ok = usable_frames(s.scan, dark=settings.dark, saturated=settings.saturated)
     for j, t in enumerate(targets):
         for f, w in zip(*grid_window(s.rotation, t, settings.grid_average_deg, n_frames=s.scan.n_frames,
-                                     usable=ok)):
+                                     usable=ok, positions=s.scan.positions if s.scan.variable else None)):
             members.setdefault(int(f), []).append((j, float(w)))
     return members
 
@@ -195,7 +198,8 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
     n_px, pitch = registrar.n_px, registrar.pitch
     rkey = stage_key("slice", settings=settings.subset(SLICE_KEYS), files={"black": capture.black_brdf,
                      "chart": capture.chart}, select=s.key, plane=plane.info["plane"], board=layout.to_dict(),
-                     crop=[n_px, pitch], gantry=asdict(rig.gantry), response=rig.camera.response)
+                     crop=[n_px, pitch], gantry=asdict(rig.gantry), response=rig.camera.response,
+                     lights=None if registrar.lights is None else registrar.lights.to_dict())
     hit = cache.load(rkey)
     if hit is not None:
         return RegisteredSlice(selection=s, **hit[0], **hit[1])
@@ -215,7 +219,7 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
     index: dict[int, list[int]] = {}  # a frame may be chosen twice (e.g. bright and specular)
     for i, f in enumerate(sel.frames):
         index.setdefault(int(f), []).append(i)
-    predict = (lambda k, _rot=rot: float(_rot.azimuth(k)))
+    predict = (lambda k, _rot=rot: float(_rot.azimuth(s.scan.position(k))))
     tol = max(5.0, 3 * abs(rot.deg_per_frame))
     # the extra frames' poses are a stage of their own: a compensation setting does not re-detect them
     wkey = stage_key("window", settings=settings.subset(WINDOW_KEYS), select=s.key)
@@ -225,7 +229,8 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
         wa = whit[0]
         window_pose = {int(f): None for f in wa["failed"]}
         window_pose.update({int(f): (r, t) for f, r, t in zip(wa["frames"], wa["rvec"], wa["tvec"])})
-    for k, img in iter_frames(s.path, sorted(set(index) | set(members)), progress=progress, label=entry.name):
+    for k, img in iter_frames(s.path, sorted(set(index) | set(members)), progress=progress, label=entry.name,
+                              scan=s.scan):
         frame_label = f"slice {entry.name} frame {k}"
         if k in index:  # a chosen frame: its failures were handled by the selection
             i = index[k][0]
@@ -271,15 +276,18 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
                 shift = dphi_sum[j] / wsum[j]
                 pv = float(targets[j] if abs(shift) <= 0.1 * abs(rot.deg_per_frame)
                            else wrap_degrees(targets[j] + shift))
-                ti, pi = light_angles(light_position(spec, pv, distance_mm=distance), plane.plane)
-                directions[gi] = (ti, pi, tv_sum[j] / wsum[j], pv)
+                tv = tv_sum[j] / wsum[j]
+                ti, pi = light_angles(light_position(spec, arm_azimuth(tv, pv, plane.plane), distance_mm=distance,
+                                                     lights=registrar.lights), plane.plane)
+                directions[gi] = (ti, pi, tv, pv)
     elif settings.resample:
         # resampling onto the uniform azimuth grid (grid frames only; others keep their azimuth)
         res, lo, hi, w = resample_azimuth(crops, meas[:, 3], targets, max_gap_deg=3 * settings.step_deg)
         images[grid] = res
         tv_i = (1 - w) * meas[lo, 2] + w * meas[hi, 2]
         for j, gi in enumerate(grid):
-            L = light_position(spec, targets[j], distance_mm=distance)
+            L = light_position(spec, arm_azimuth(tv_i[j], targets[j], plane.plane), distance_mm=distance,
+                               lights=registrar.lights)
             ti, pi = light_angles(L, plane.plane)
             directions[gi] = (ti, pi, tv_i[j], targets[j])
     order = np.argsort(directions[:, 3], kind="stable")

@@ -82,9 +82,10 @@ def _check_videos(capture, infos: list[VideoInfo]) -> None:
                                f"rig.toml camera.codec says {rig.camera.codec!r}")
     # extra videos in the videos folder(s) the rig does not name
     named = {p.resolve() for p in capture.videos}
-    for folder in {p.parent for p in capture.videos}:
+    # the capture's own folders (a video may be a link to a file elsewhere)
+    for folder in {(capture.root / e.video).parent for e in rig.slices}:
         for f in sorted(folder.iterdir()):
-            if f.suffix.lower() in (".avi", ".mov", ".mp4", ".mkv") and f.resolve() not in named:
+            if f.suffix.lower() in (".avi", ".mov", ".mp4", ".mkv", ".mts", ".m2ts") and f.resolve() not in named:
                 raise BtfscanError(f"{f}: video not listed in rig.toml [[slices]] (expected only "
                                    f"{', '.join(sorted(p.name for p in capture.videos))}); remove it or add its slice")
     canon = sorted(rig.canonical_index(e) for e in rig.slices)
@@ -191,7 +192,7 @@ def plane_stage(inputs: CaptureInputs, selections: list, cam: CameraModel, cache
         for s in selections:
             grid = [i for i, r in enumerate(s.frames.role) if r == "grid"]
             pick = [grid[j] for j in np.linspace(0, len(grid) - 1, settings.plane_frames_per_slice).astype(int)]
-            imgs = decode_frames(s.path, s.frames.frames[pick], progress=False)
+            imgs = decode_frames(s.path, s.frames.frames[pick], progress=False, scan=s.scan)
             for i, img in zip(pick, imgs):
                 g = linearize(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), rig.camera.response)
                 c = s.poses["corners"][i]

@@ -79,7 +79,7 @@ def half_vector_neighbours(slice_directions: ArrayLike, target_directions: Array
     return indptr, np.nonzero(near)[1].astype(np.int64)
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _factors(p, fr, c, lx, ly, lz, vx, vy, vz, lv, f5):
     """(d_r, d_g, d_b, g): the fitted diffuse + retro terms and the lobe's G·F/(F0·v·n) at one direction pair.
 
@@ -107,7 +107,7 @@ def _factors(p, fr, c, lx, ly, lz, vx, vy, vz, lv, f5):
     return d0, d1, d2, G * F / max(vn, _VN_FLOOR)
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _bound_all(params, X, agree, gs, gt, tsel, nb_ptr, nb_idx, l_ptr, l_idx, l_dat, out, clamp):
     """Per texel n: U (len(tsel), 3) at the targets ``tsel``; ``clamp``: out[tsel] = min(out, U), else out[tsel] = U
     (+inf where the fit is trusted).

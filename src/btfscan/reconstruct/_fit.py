@@ -26,7 +26,7 @@ from btfscan.reconstruct._nnls import _solve_linear
 from btfscan.reconstruct._reflectance import LOWER, N_PARAMS, UPPER, _basis, direction_geometry
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _start_cost(th, y, sat, w, delta, geo, lo, hi, B, c, G, rr, m):
     _clip(th, lo, hi)
     _basis(th, geo, B)
@@ -34,7 +34,7 @@ def _start_cost(th, y, sat, w, delta, geo, lo, hi, B, c, G, rr, m):
     return _model_and_cost(B, c, y, sat, delta, m)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _fit_texel(y3, sat3, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out):
     """Fit one texel: y3 (3, S) samples, sat3 (3, S) saturation flags; writes out (16,).
 
@@ -178,7 +178,7 @@ def _fit_texel(y3, sat3, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_st
     return best_cost, n_it
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, error_model="numpy")
 def _fit_all(Y, SAT, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out, cost, iters):
     T = Y.shape[0]
     for t in nb.prange(T):

@@ -19,7 +19,7 @@ from btfscan.reconstruct._numba_cache import flush_if_changed
 from btfscan.reconstruct._reflectance import _basis, _frame
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _model_and_cost(B, c, y, sat, delta, m):
     """Model m = cᵀB and robust (soft-L1) cost; saturated samples are lower bounds."""
     S = y.shape[0]
@@ -29,25 +29,21 @@ def _model_and_cost(B, c, y, sat, delta, m):
         ms = c[0] * B[0, s] + c[1] * B[1, s] + c[2] * B[2, s]
         m[s] = ms
         rs = y[s] - ms
-        if sat[s] and rs < 0.0:
-            rs = 0.0
+        rs = 0.0 if (sat[s] & (rs < 0.0)) else rs
         cost += 2.0 * d2 * (math.sqrt(1.0 + rs * rs / d2) - 1.0)
     return cost
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _weights(y, m, sat, delta, w):
     """IRLS weights of the soft-L1 loss; 0 for saturated samples the model already exceeds."""
     d2 = delta * delta
     for s in range(y.shape[0]):
         rs = y[s] - m[s]
-        if sat[s] and rs <= 0.0:
-            w[s] = 0.0
-        else:
-            w[s] = 1.0 / math.sqrt(1.0 + rs * rs / d2)
+        w[s] = 0.0 if (sat[s] & (rs <= 0.0)) else 1.0 / math.sqrt(1.0 + rs * rs / d2)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _clip(th, lo, hi):
     for j in range(th.shape[0]):
         if th[j] < lo[j]:
@@ -56,7 +52,7 @@ def _clip(th, lo, hi):
             th[j] = hi[j]
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _basis_jac(th, geo, c, B, J):
     """Columns 2–6 of J (S, 7): derivative of the model cᵀB w.r.t. ψ, ln αx, ln αy, F0, ln w."""
     nx, ny, nz, ux, uy, uz, wx, wy, wz = _frame(th)
@@ -129,7 +125,7 @@ def _basis_jac(th, geo, c, B, J):
         J[s, 5] = cb * (-f5 / (f0 * f0)) / (1.0 + kf * f5)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _kaufman(B, c, w, J):
     """Project J's columns off the span of the free basis functions (weighted), in place."""
     S = B.shape[1]
@@ -197,7 +193,7 @@ def _kaufman(B, c, w, J):
             J[s, j] -= b0 * Z[0, j] + b1 * Z[1, j] + b2 * Z[2, j]
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
     """Projected Levenberg–Marquardt on the variable-projection residual, from ``th`` (in place).
 

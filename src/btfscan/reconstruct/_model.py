@@ -35,7 +35,7 @@ from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, pre
 CLIP_LEVEL = 0.99
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _csr_scale_add(indptr, indices, data, X, kappa_out, out):
     """out[t] = kappa_out · out[t] + Σ_j data[j] · X[indices[j]] over CSR row t (float32, in place).
 

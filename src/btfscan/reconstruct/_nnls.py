@@ -14,7 +14,7 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _nnls3(G, r, yy, c):
     """Exact NNLS for 3 unknowns: min cᵀGc − 2cᵀr + yy, c ≥ 0 (all 7 active sets).
 
@@ -107,7 +107,7 @@ def _nnls3(G, r, yy, c):
     return best
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _solve_linear(B, y, w, c, G, r):
     """Weighted NNLS of y ≈ cᵀB (weights w); fills c; uses scratch G (3,3), r (3)."""
     S = y.shape[0]
@@ -116,10 +116,8 @@ def _solve_linear(B, y, w, c, G, r):
         for j in range(3):
             G[i, j] = 0.0
     yy = 0.0
-    for s in range(S):
+    for s in range(S):  # no skip of w = 0 (those terms add 0): without a branch the sums vectorise
         ws = w[s]
-        if ws == 0.0:
-            continue
         b0 = B[0, s]
         b1 = B[1, s]
         b2 = B[2, s]
@@ -140,7 +138,7 @@ def _solve_linear(B, y, w, c, G, r):
     _nnls3(G, r, yy, c)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _solve_sym(A, g, x):
     """Solve the small SPD system A x = g by Cholesky; returns False if not SPD."""
     n = g.shape[0]

@@ -81,9 +81,12 @@ def direction_geometry(directions: ArrayLike) -> NDArray[np.float64]:
 
 
 # --------------------------------------------------------------------------- numba kernels
+# The kernels of the fit, the evaluation and the bound use error_model="numpy": a division by zero
+# gives ±inf/NaN (the operands are kept away from zero where it matters) instead of a check that
+# raises ZeroDivisionError at every division, which kept the loops from vectorising.
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _frame(th):
     """Normal n and rotated tangents u, w (each 3 floats) of nonlinear parameters ``th``."""
     sx = th[0]
@@ -110,7 +113,7 @@ def _frame(th):
             -s * tx + c * bx, -s * ty + c * by, -s * tz + c * bz)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _basis(th, geo, B):
     """Fill B (3, S) with the diffuse, specular and retro basis functions at ``th``.
 
@@ -168,13 +171,13 @@ def _basis(th, geo, B):
         a2l = (lu * lu * ax2 + lw * lw * ay2) / (lns * lns)
         a2v = (vu * vu * ax2 + vw * vw * ay2) / (vns * vns)
         spec = dnorm * (1.0 + kf * gf5[s]) / (q * q * vns * 0.5 * (math.sqrt(1.0 + a2l) + math.sqrt(1.0 + a2v)))
-        ok = (ln > 0.0) and (vn > 1e-4) and (hn > 0.0)
+        ok = (ln > 0.0) & (vn > 1e-4) & (hn > 0.0)  # not `and`: no branches, the loop vectorises
         B0[s] = lnc
         B1[s] = spec if ok else 0.0
         B2[s] = lnc / (z * z)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _texel_constants(params, F):
     """Per-texel constants F (T, 25) of :func:`_evaluate_all` (frame, roughness, colours)."""
     for t in range(params.shape[0]):
@@ -202,7 +205,7 @@ def _texel_constants(params, F):
             F[t, 16 + k] = p[7 + k]
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _lobe_rgb(f, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv1, f5):
     """Model RGB (never negative) of one texel's constants ``f`` (25,) at one direction pair.
 
@@ -240,7 +243,7 @@ def _lobe_rgb(f, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv1, f5):
     return (r if r > 0.0 else 0.0), (g if g > 0.0 else 0.0), (b if b > 0.0 else 0.0)
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _evaluate_all(params, geo, out):
     """out (S, T, 3) float32 = model(params (T, 16)) at geo (S, 11), never negative.
 
@@ -259,7 +262,7 @@ def _evaluate_all(params, geo, out):
             out[s, t, 2] = b
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _evaluate_pairs(params, geo, out):
     """out (P, 3) float32 = model(params[p]) at geo[p] for every p; parallel over P."""
     P = params.shape[0]

@@ -12,7 +12,7 @@ A method is a class registered under a name::
 values; the returned :class:`Prepared` then maps a whole texel block of the
 S slice samples, float32 (S, h, w, 3), to the T targets, float32 (T, h, w, 3).
 Linear methods return a :class:`LinearPrepared`, whose ``matrix`` is the sparse
-(T, S) map and whose ``apply`` is one dense float32 GEMM on ``block.reshape(S, -1)``.
+(T, S) map and whose ``apply`` is one float32 sparse product on ``block.reshape(S, -1)``.
 
 Cosine handling (docs/reconstruction.md, "Cosine handling") is done here, in the front, for every method:
 samples are divided by cos θi of their own light direction before the method
@@ -102,7 +102,8 @@ def _as_block(block: ArrayLike, n_samples: int) -> NDArray[np.float32]:
 
 
 class LinearPrepared(Prepared):
-    """A linear method: one sparse (T, S) matrix, applied as a dense float32 GEMM.
+    """A linear method: one sparse (T, S) matrix, applied to a block by a float32 sparse product
+    over its non-zeros only (about 40 of the 240 samples per target), on every core.
 
     ``clamp`` clips the outputs at 0 (linear extrapolation can overshoot below 0).
     """
@@ -114,6 +115,7 @@ class LinearPrepared(Prepared):
         self.n_targets, self.n_samples = self.matrix.shape
         self.clamp = bool(clamp)
         self._dense: NDArray[np.float32] | None = None
+        self._csr32: tuple[NDArray, NDArray, NDArray] | None = None
 
     @property
     def dense(self) -> NDArray[np.float32]:
@@ -125,21 +127,31 @@ class LinearPrepared(Prepared):
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_dense"] = None  # rebuilt on the worker: the CSR is smaller
+        state["_csr32"] = None
         return state
 
-    def apply_rows(self, block: ArrayLike, start: int, stop: int, out: NDArray | None = None) -> NDArray[np.float32]:
-        """Targets ``start:stop`` only: float32 (stop - start, h, w, 3)."""
+    def apply_rows(self, block: ArrayLike, start: int, stop: int, out: NDArray | None = None, *,
+                   threads: int | None = None) -> NDArray[np.float32]:
+        """Targets ``start:stop`` only: float32 (stop - start, h, w, 3); ``threads`` (default one per
+        core) share the rows."""
+        from btfscan.reconstruct._spmm import sparse_rows_product
+
         x = _as_block(block, self.n_samples)
         s = x.shape[0]
-        m = self.dense[start:stop]
-        if out is None:
-            y = m @ x.reshape(s, -1)
-        else:
-            y = out.reshape(stop - start, -1)
-            np.matmul(m, x.reshape(s, -1), out=y)
-        if self.clamp:
-            np.maximum(y, 0.0, out=y)
-        return y.reshape((stop - start,) + x.shape[1:])
+        if not 0 <= start <= stop <= self.n_targets:
+            raise BtfscanError(f"target rows {start}..{stop} outside 0..{self.n_targets}")
+        shape = (stop - start,) + x.shape[1:]
+        direct = out is not None and out.dtype == np.float32 and out.flags.c_contiguous and out.shape == shape
+        y = out if direct else np.empty(shape, dtype=np.float32)
+        if self._csr32 is None:
+            m = self.matrix
+            self._csr32 = (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float32))
+        sparse_rows_product(*self._csr32, x.reshape(s, -1), y.reshape(stop - start, -1), row0=start, clamp=self.clamp,
+                            threads=threads)
+        if out is not None and not direct:
+            out[...] = y
+            return out
+        return y
 
     def apply(self, block: ArrayLike) -> NDArray[np.float32]:
         return self.apply_rows(block, 0, self.n_targets)
@@ -252,7 +264,7 @@ def reconstruct_array(
 ) -> NDArray[np.float32]:
     """Reconstruct in memory: samples (S, H, W, 3) -> float32 (T, H, W, 3), T = 6561 by default.
 
-    Linear methods run as one GEMM over all texels; others block by block
+    Linear methods run as one sparse product over all texels; others block by block
     (``block`` × ``block`` texels).
     """
     x = np.asarray(samples)

@@ -1,13 +1,16 @@
-"""Streaming reconstruction of a slice-set store into a BTF store through Dask.
+"""Streaming reconstruction of a slice-set store into a BTF store (paper §III; docs/reconstruction.md).
 
 The method is prepared once from the directions; the texels are cut into
-``block`` × ``block`` tiles, one task each: read that tile of all S sample
-images, map it to the 6561 targets (a linear method in row groups of 729
-targets, so a task holds at most ~(S + 729)·block²·3 floats) and write it into
-the output store, whose chunks are aligned with the tiles (no two tasks touch a
-chunk). Tasks return the method's per-texel maps, if any, which are assembled
-and stored as extra arrays at the end. Memory is bounded by the block size,
-not by the number of texels.
+``block`` × ``block`` tiles whose output chunks (81 images × the tile) no two
+tiles share. A linear method on this machine runs texel-major in one pipeline:
+a reader thread fetches the next tile of all S sample images while the sparse
+product maps the current one to 729 targets at a time on every core, and a
+writer thread casts each finished group to the output dtype and writes its
+chunks while the next group is computed (compute overlapped with I/O, at most
+a few groups in flight). Other methods, and any method on a dask.distributed
+cluster, run one task per tile (read, map, write); tasks return the method's
+per-texel maps, if any, which are assembled and stored as extra arrays at the
+end. Memory is bounded by the block size, not by the number of texels.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from btfscan.reconstruct._registry import LinearPrepared, Prepared, prepare
 
 #: Output chunk length along the image axis (one view direction's 81 lights).
 IMAGE_CHUNK = 81
-#: Targets per GEMM row group in a task (9 image chunks).
+#: Targets per row group of a linear method's product (9 image chunks).
 ROW_GROUP = 729
 
 
@@ -70,6 +73,79 @@ def _run_block(
         write_region(dst, (0, r0, c0, 0), _cast(y, dst.dtype))
     maps = {k: np.asarray(v, dtype=np.float32) for k, v in (prepared.maps(x) or {}).items()}
     return r0, c0, maps
+
+
+def _run_linear_local(args_list, prepared: LinearPrepared, progress: bool, workers: int | None) -> list:
+    """The linear pipeline: read tile i+1 | compute tile i's row groups | cast and write the previous group."""
+    import queue
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import zarr
+    from threadpoolctl import threadpool_limits
+
+    if not args_list:
+        return []
+    src = zarr.open_array(args_list[0][0], mode="r")
+    dst = zarr.open_array(args_list[0][1], mode="r+")
+    n_t = prepared.n_targets
+    groups = [(t0, min(t0 + ROW_GROUP, n_t)) for t0 in range(0, n_t, ROW_GROUP)]
+    threads = workers or os.cpu_count() or 1
+    # finished groups wait here for the writer; a full queue holds the compute back (bounded memory)
+    pending: queue.Queue = queue.Queue(maxsize=2)
+    free: queue.Queue = queue.Queue()
+    failure: list[BaseException] = []
+
+    def writer() -> None:
+        while True:
+            item = pending.get()
+            if item is None:
+                return
+            buf, t0, t1, r0, c0 = item
+            try:
+                if not failure:
+                    write_region(dst, (t0, r0, c0, 0), _cast(buf[: t1 - t0], dst.dtype))
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                failure.append(exc)
+            finally:
+                free.put(buf)
+
+    def read(a) -> np.ndarray:
+        _, _, r0, r1, c0, c1 = a
+        return np.ascontiguousarray(src[:, r0:r1, c0:c1, :], dtype=np.float32)
+
+    out = threading.Thread(target=writer, name="btfscan-reconstruct-writer", daemon=True)
+    out.start()
+    results = []
+    try:
+        with ThreadPoolExecutor(max_workers=1) as reader, _bar(len(args_list), progress) as bar, \
+                threadpool_limits(limits=1):
+            nxt = reader.submit(read, args_list[0])
+            for i, a in enumerate(args_list):
+                x = nxt.result()
+                if i + 1 < len(args_list):
+                    nxt = reader.submit(read, args_list[i + 1])
+                _, _, r0, r1, c0, c1 = a
+                shape = (ROW_GROUP, r1 - r0, c1 - c0, 3)
+                for t0, t1 in groups:
+                    if failure:
+                        raise failure[0]
+                    try:
+                        buf = free.get_nowait()
+                        if buf.shape != shape:
+                            raise queue.Empty
+                    except queue.Empty:
+                        buf = np.empty(shape, dtype=np.float32)
+                    prepared.apply_rows(x, t0, t1, out=buf[: t1 - t0], threads=threads)
+                    pending.put((buf, t0, t1, r0, c0))
+                results.append((r0, c0, {}))
+                bar.update(1)
+    finally:
+        pending.put(None)
+        out.join()
+    if failure:
+        raise failure[0]
+    return results
 
 
 def _tiles(h: int, w: int, b: int) -> list[tuple[int, int, int, int]]:
@@ -192,7 +268,9 @@ def reconstruct(
             (str(src.path / "images"), str(writer.partial_path / "images"), r0, r1, c0, c1)
             for r0, r1, c0, c1 in _tiles(h, w, b)
         ]
-        if scheduler is None or scheduler in ("threads", "synchronous"):
+        if isinstance(prepared, LinearPrepared) and scheduler in (None, "threads"):
+            results = _run_linear_local(args_list, prepared, progress, workers)
+        elif scheduler is None or scheduler in ("threads", "synchronous"):
             results = _execute_local(args_list, prepared, progress, scheduler or "threads", workers)
         else:
             results = _execute_distributed(args_list, prepared, progress, scheduler)

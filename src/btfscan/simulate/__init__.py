@@ -18,6 +18,7 @@ __all__ = ["MaterialSource", "btf_interpolation_map", "choose_azimuths", "direct
 
 # The virtual gantry: a material on the rotating rig, recorded as eight slice videos (a capture folder).
 from btfscan.simulate._gantry import make_rig, render_slice, simulate  # noqa: E402
+from btfscan.simulate._ball import render_light_stills  # noqa: E402
 from btfscan.simulate._gantry_render import SliceRenderer, decode_response, encode_response, rgb_to_yuvj420  # noqa: E402
 from btfscan.simulate._gantry_scene import (  # noqa: E402
     GantrySettings,
@@ -31,5 +32,5 @@ from btfscan.simulate._gantry_scene import (  # noqa: E402
 
 __all__ += [
     "GantrySettings", "Scene", "SliceRenderer", "SliceTruth", "build_scene", "camera_pose", "decode_response",
-    "encode_response", "irradiance", "light_position", "make_rig", "render_slice", "rgb_to_yuvj420", "simulate",
+    "encode_response", "irradiance", "light_position", "make_rig", "render_light_stills", "render_slice", "rgb_to_yuvj420", "simulate",
 ]

@@ -38,6 +38,7 @@ from btfscan.io import (
 )
 from btfscan.io import black_reference_brdf, write_utia_brdf
 from btfscan.io import check_output, commit_output, prepare_output
+from btfscan.simulate._ball import render_light_stills
 from btfscan.simulate._gantry_render import (
     SliceRenderer,
     board_textures,
@@ -107,10 +108,14 @@ def make_rig(settings: GantrySettings) -> Rig:
         gantry=dataclasses.replace(rig.gantry, arm_offset_deg=float(settings.arm_offset_deg),
                                    camera_distance_mm=float(settings.camera_distance_mm),
                                    light_distance_mm=float(settings.light_distance_mm),
-                                   led_beam_deg=float(settings.led_beam_deg)),
+                                   led_beam_deg=float(settings.led_beam_deg),
+                                   speed_deg_s=360.0 / float(settings.seconds_per_slice)),
         camera=dataclasses.replace(rig.camera, resolution=tuple(int(v) for v in settings.resolution),
                                    fps=float(settings.fps), auto_exposure=bool(settings.auto_exposure),
-                                   exposure_compensation_ev=float(settings.exposure_compensation_ev)),
+                                   exposure_compensation_ev=float(settings.exposure_compensation_ev),
+                                   codec=video_format(settings)[0]),
+        slices=tuple(dataclasses.replace(e, video=str(Path(e.video).with_suffix(CONTAINERS[settings.container][1])))
+                     for e in rig.slices),
     )
 
 
@@ -120,18 +125,129 @@ def make_rig(settings: GantrySettings) -> Rig:
 _STATE: dict[str, Any] = {}
 
 
-def _video_stream(path: Path, settings: GantrySettings):
-    container = av.open(str(path), mode="w", format="avi")
-    rate = Fraction(settings.fps).limit_denominator(1001)
-    stream = container.add_stream("mjpeg", rate=rate)
-    stream.width, stream.height = settings.resolution
-    stream.pix_fmt = "yuvj420p"
-    cc = stream.codec_context
-    cc.flags |= av.codec.context.Flags.qscale if hasattr(av.codec.context, "Flags") else 0
-    q = int(settings.jpeg_qscale)
-    cc.qmin = q
-    cc.qmax = q
-    return container, stream
+#: containers the simulator writes: FFmpeg format and file extension (docs/capture-format.md)
+CONTAINERS = {"avi": ("avi", ".avi"), "mp4": ("mp4", ".mp4"), "mov": ("mov", ".mov"), "mts": ("mpegts", ".mts")}
+CODECS = {"mjpeg": "mjpeg", "h264": "libx264", "hevc": "libx265"}
+#: codec and container pairs FFmpeg cannot write (M-JPEG is not carried in MPEG-TS, HEVC not in AVI)
+_UNSUPPORTED = {("mjpeg", "mts"), ("hevc", "avi")}
+
+
+def video_format(settings: GantrySettings) -> tuple[str, str, str, str]:
+    """(codec, container, range, matrix) of the simulated videos, 'auto' resolved: M-JPEG full
+    range BT.601, H.264/HEVC limited range BT.709, as cameras write them (docs/capture-format.md).
+
+    >>> video_format(GantrySettings(codec="h264", container="mp4"))
+    ('h264', 'mp4', 'limited', 'bt709')
+    """
+    s = settings
+    if s.codec not in CODECS:
+        raise BtfscanError(f"codec {s.codec!r}: expected one of {', '.join(map(repr, CODECS))}")
+    if s.container not in CONTAINERS:
+        raise BtfscanError(f"container {s.container!r}: expected one of {', '.join(map(repr, CONTAINERS))}")
+    if (s.codec, s.container) in _UNSUPPORTED:
+        raise BtfscanError(f"codec {s.codec!r} cannot be written in container {s.container!r} "
+                           "(M-JPEG: avi, mp4, mov; HEVC: mp4, mov, mts)")
+    rng = s.video_range if s.video_range != "auto" else ("full" if s.codec == "mjpeg" else "limited")
+    mat = s.video_matrix if s.video_matrix != "auto" else ("bt601" if s.codec == "mjpeg" else "bt709")
+    if rng not in ("limited", "full"):
+        raise BtfscanError(f"video range {s.video_range!r}: expected 'auto', 'limited' or 'full'")
+    if mat not in ("bt601", "bt709"):
+        raise BtfscanError(f"video matrix {s.video_matrix!r}: expected 'auto', 'bt601' or 'bt709'")
+    if int(s.display_rotation_deg) % 90:
+        raise BtfscanError(f"display rotation {s.display_rotation_deg}: expected a multiple of 90 degrees")
+    return s.codec, s.container, rng, mat
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _rgb_to_yuv420(rgb, kr, kb, full, Y, U, V):  # pragma: no cover - compiled
+    """YCbCr 4:2:0 planes of 8-bit RGB with matrix (kr, kb), full or limited range, chroma from
+    the mean of each 2×2 block; rounded."""
+    H, W = rgb.shape[0], rgb.shape[1]
+    kg = 1.0 - kr - kb
+    ys, yo, cs = (1.0, 0.0, 1.0) if full else (219.0 / 255.0, 16.0, 224.0 / 255.0)
+    for y in range(H):
+        for x in range(W):
+            v = kr * rgb[y, x, 0] + kg * rgb[y, x, 1] + kb * rgb[y, x, 2]
+            Y[y, x] = np.uint8(min(max(yo + ys * v + 0.5, 0.0), 255.0))
+    for j in range(H // 2):
+        for i in range(W // 2):
+            r = 0.25 * (float(rgb[2 * j, 2 * i, 0]) + rgb[2 * j, 2 * i + 1, 0] + rgb[2 * j + 1, 2 * i, 0]
+                        + rgb[2 * j + 1, 2 * i + 1, 0])
+            g = 0.25 * (float(rgb[2 * j, 2 * i, 1]) + rgb[2 * j, 2 * i + 1, 1] + rgb[2 * j + 1, 2 * i, 1]
+                        + rgb[2 * j + 1, 2 * i + 1, 1])
+            b = 0.25 * (float(rgb[2 * j, 2 * i, 2]) + rgb[2 * j, 2 * i + 1, 2] + rgb[2 * j + 1, 2 * i, 2]
+                        + rgb[2 * j + 1, 2 * i + 1, 2])
+            lum = kr * r + kg * g + kb * b
+            U[j, i] = np.uint8(min(max(128.0 + cs * (b - lum) / (2 * (1 - kb)) + 0.5, 0.0), 255.0))
+            V[j, i] = np.uint8(min(max(128.0 + cs * (r - lum) / (2 * (1 - kr)) + 0.5, 0.0), 255.0))
+
+
+class _VideoWriter:
+    """One slice's video as the settings' camera writes it: codec, container, range and matrix
+    (tagged in the stream), key frame interval and display rotation."""
+
+    def __init__(self, path: Path, settings: GantrySettings):
+        from av.video.reformatter import ColorRange, Colorspace
+
+        codec, box, rng, mat = video_format(settings)
+        self.full, self.rot = rng == "full", int(settings.display_rotation_deg) % 360
+        self.kr, self.kb = (0.299, 0.114) if mat == "bt601" else (0.2126, 0.0722)
+        self.native = codec == "mjpeg" and self.full and mat == "bt601"  # the renderer's own JFIF planes
+        self.container = av.open(str(path), mode="w", format=CONTAINERS[box][0])
+        rate = Fraction(settings.fps).limit_denominator(1001)
+        st = self.container.add_stream(CODECS[codec], rate=rate)
+        W, H = settings.resolution
+        if self.rot in (90, 270):
+            W, H = H, W
+        st.width, st.height = W, H
+        cc = st.codec_context
+        self.pix = ("yuvj420p" if self.full else "yuv420p") if codec == "mjpeg" else "yuv420p"
+        st.pix_fmt = self.pix
+        cc.color_range = ColorRange.JPEG if self.full else ColorRange.MPEG
+        cc.colorspace = Colorspace.ITU601 if mat == "bt601" else Colorspace.ITU709
+        cc.color_primaries = cc.color_trc = 6 if mat == "bt601" else 1
+        gop = max(1, int(round(settings.gop_seconds * settings.fps)))
+        if codec == "mjpeg":
+            cc.flags |= av.codec.context.Flags.qscale if hasattr(av.codec.context, "Flags") else 0
+            cc.qmin = cc.qmax = int(settings.jpeg_qscale)
+            if not self.full:
+                cc.options = {"strict": "-1"}  # limited-range M-JPEG is non-standard JPEG
+        elif codec == "h264":
+            st.options = {"crf": str(int(settings.video_crf)), "preset": "veryfast", "g": str(gop)}
+        else:
+            st.options = {"crf": str(int(settings.video_crf)), "preset": "ultrafast",
+                          "x265-params": f"log-level=error:keyint={gop}:min-keyint={gop}"}
+        if self.rot:
+            st.set_display_rotation(self.rot)
+        self.stream, self.cc = st, cc
+        self.planes = np.empty((H * 3 // 2, W), np.uint8)
+        self.n = 0
+
+    def write(self, renderer: SliceRenderer) -> None:
+        if self.native and not self.rot:
+            # JFIF YCbCr 4:2:0 computed by the renderer is what the encoder would convert rgb24 to
+            buf = renderer.yuvj420()
+        else:
+            rgb = np.rot90(renderer.out_u8, -self.rot // 90) if self.rot else renderer.out_u8
+            H, W = rgb.shape[:2]
+            flat = self.planes.reshape(-1)
+            Y = flat[: H * W].reshape(H, W)
+            U = flat[H * W: H * W + H * W // 4].reshape(H // 2, W // 2)
+            V = flat[H * W + H * W // 4:].reshape(H // 2, W // 2)
+            _rgb_to_yuv420(np.ascontiguousarray(rgb), self.kr, self.kb, self.full, Y, U, V)
+            buf = self.planes
+        vf = av.VideoFrame.from_ndarray(buf, format=self.pix)
+        vf.pts = self.n
+        vf.color_range, vf.colorspace = self.cc.color_range, self.cc.colorspace
+        self.n += 1
+        for pkt in self.stream.encode(vf):
+            self.container.mux(pkt)
+
+    def close(self, *, flush: bool = True) -> None:
+        if flush:
+            for pkt in self.stream.encode():
+                self.container.mux(pkt)
+        self.container.close()
 
 
 def _auto_exposure_target(s: GantrySettings) -> float:
@@ -150,9 +266,7 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
         "frame", "time_s", "exposure", "shutter_s", "rvec_x", "rvec_y", "rvec_z", "tvec_x", "tvec_y",
         "tvec_z", "camera_x", "camera_y", "camera_z", "light_x", "light_y", "light_z", "theta_i", "phi_i",
         "theta_v", "phi_v", "nominal_phi_v", "nominal_phi_i", "irradiance")}
-    container = stream = None
-    if video is not None:
-        container, stream = _video_stream(video, s)
+    writer = _VideoWriter(video, s) if video is not None else None
     key_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     shutter = s.shutter_s
 
@@ -195,11 +309,8 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
             img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=shutter, noise_offset=off,
                                          shading=shade, tex_blurred=True)
-            if stream is not None:
-                # JFIF YCbCr 4:2:0 computed here is what the encoder would convert rgb24 to
-                vf = av.VideoFrame.from_ndarray(renderer.yuvj420(), format="yuvj420p")
-                for pkt in stream.encode(vf):
-                    container.mux(pkt)
+            if writer is not None:
+                writer.write(renderer)
             t = f / s.fps
             R, tv, C = camera_pose(scene, sl, t, f)
             L = light_position(scene, sl, t)
@@ -222,12 +333,12 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             if counter is not None:
                 with counter.get_lock():
                     counter.value += 1
-        if stream is not None:
-            for pkt in stream.encode():
-                container.mux(pkt)
+        if writer is not None:
+            writer.close()
+            writer = None
     finally:
-        if container is not None:
-            container.close()
+        if writer is not None:
+            writer.close(flush=False)
     out = {k: np.asarray(v, np.float64) for k, v in cols.items()}
     out["frame"] = out["frame"].astype(np.int64)
     out["slice"] = np.full(len(out["frame"]), sl.index, np.int64)
@@ -353,7 +464,8 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
              progress: bool = True, overwrite: bool = False) -> Path:
     """Record the eight slices of ``material`` on the virtual gantry into the capture folder ``out_dir``.
 
-    Writes ``rig.toml``, ``videos/*.avi``, ``calibration/``, ``targets/`` and (unless
+    Writes ``rig.toml``, ``videos/`` (one video per slice in ``settings``' codec and container),
+    ``calibration/``, ``targets/`` and (unless
     ``settings.write_truth`` is False) ``truth/`` (docs/capture-format.md). The folder is written
     under ``<out_dir>.partial`` and renamed at the end; an existing capture folder (one with
     ``rig.toml``) is replaced only with ``overwrite``, anything else never (``docs/conventions.md``).
@@ -366,6 +478,7 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
         raise BtfscanError(f"resolution must be even and at least 64x36, got {W}x{H}")
     if s.frames_per_slice < 2:
         raise BtfscanError("a slice needs at least 2 frames (seconds per slice × fps)")
+    video_format(s)
     out = check_output(out_dir, force=overwrite, kind="capture")
     t_start = time.perf_counter()
     mat = load_material(material, seed=s.seed)
@@ -396,6 +509,8 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                 results[k] = _worker(k)[1]
                 bar.update(counter.value - bar.n)
             calib_poses = render_calibration(scene, grid, calib_dir)
+            light_truth = render_light_stills(scene, black, tmp / rig.lights.path, grid=grid,
+                                              board=_STATE.get("board"))
         else:
             # spawned workers (a forked OpenCV thread pool can deadlock) rebuild the same scene
             ctx = mp.get_context("spawn")
@@ -405,6 +520,7 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                 # the calibration stills meanwhile, here: 8 slices split evenly over the workers,
                 # so a ninth task would only add its time to one of them
                 calib_poses = render_calibration(scene, grid, calib_dir)
+                light_truth = render_light_stills(scene, black, tmp / rig.lights.path, grid=grid)
                 done = 0
                 while done < len(rig.slices):
                     try:
@@ -429,7 +545,8 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
                 write_reference(mat, tmp / ref, size=s.truth_size, pitch_mm=rig.board.crop_size_mm / s.truth_size,
                                 seed=s.seed, progress=progress)
             with open(tmp / "truth" / "truth.toml", "wb") as fh:
-                tomli_w.dump(_truth_toml(scene, mat, calib_poses, ref, elapsed), fh)
+                tomli_w.dump({**_truth_toml(scene, mat, calib_poses, ref, elapsed),
+                              **({"lights": light_truth} if light_truth else {})}, fh)
     except BaseException:
         bar.close()
         shutil.rmtree(tmp, ignore_errors=True)

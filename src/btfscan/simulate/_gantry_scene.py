@@ -43,6 +43,18 @@ class GantrySettings:
     start_azimuth_error_deg: float = 0.5  # (random) camera azimuth at t = 0, per slice
     elevation_error_deg: float = 0.3  # (random) true camera / LED elevations vs nominal
     led_azimuth_error_deg: float = 0.2  # (random) LED azimuth vs the arm coupling
+    # fixed errors of the two LEDs (L1, L2) on every slice each lights, on top of the random ones,
+    # and of the arm offset α (the rig file keeps the nominal values): what the light calibration
+    # recording measures (docs/lights.md)
+    led_elevation_offset_deg: tuple[float, float] = (0.0, 0.0)
+    led_azimuth_offset_deg: tuple[float, float] = (0.0, 0.0)
+    arm_offset_error_deg: float = 0.0
+    # the light calibration recording (calibration/lights/): stills of a chrome ball per LED
+    light_stills: int = 12  # stills per LED, at arm positions evenly around the turn; 0: none
+    ball_diameter_mm: float = 15.0
+    ball_offset_mm: tuple[float, float] | None = None  # ball centre off the board centre; None: random within ±1
+    ball_reflectance: float = 0.04  # at normal incidence, Schlick's Fresnel towards grazing: a black glossy (ceramic) ball; chrome: 0.6
+    led_size_deg: float = 0.6  # angular std of the frosted LED's radiance profile seen from the board
     roll_error_deg: float = 0.3  # (random) camera roll about its axis
     aim_error_mm: float = 0.5  # (random) where the optical axis meets the board
     jitter_rot_deg: float = 0.015  # vibration: std of the camera's rotation per frame
@@ -57,6 +69,16 @@ class GantrySettings:
     noise_shot: float = 2.0e-4  # variance per unit linear signal (signal in [0, 1] = clip level)
     noise_read: float = 0.002  # read-noise std (linear)
     jpeg_qscale: int = 3  # M-JPEG quantiser scale (2 best .. 31 worst)
+    # the videos as a camera writes them (docs/capture-format.md): codec mjpeg | h264 | hevc, container
+    # avi | mp4 | mov | mts, YCbCr range limited | full and matrix bt601 | bt709 ("auto": the codec's
+    # usual: M-JPEG full-range BT.601, H.264/HEVC limited-range BT.709), all tagged in the stream
+    codec: str = "mjpeg"
+    container: str = "avi"
+    video_range: str = "auto"
+    video_matrix: str = "auto"
+    video_crf: int = 16  # H.264/HEVC constant-rate quality (x264/x265 CRF; lower is better)
+    gop_seconds: float = 1.0  # H.264/HEVC key frame interval (cameras: 0.5-1 s)
+    display_rotation_deg: int = 0  # frames stored turned by −this, with a display matrix turning them back
     led_colour: tuple[float, float, float] = (1.0, 0.97, 0.92)
     camera_matrix_rgb: tuple[tuple[float, float, float], ...] = (
         (1.04, -0.03, -0.01), (-0.02, 1.03, -0.01), (0.00, -0.04, 1.08))
@@ -148,7 +170,9 @@ def build_scene(settings: GantrySettings, rig: Rig) -> Scene:
     tilt = tuple(rng.uniform(-0.5, 0.5, 2)) if s.sample_tilt_deg is None else tuple(map(float, s.sample_tilt_deg))
     R_tilt = _rot_y(math.radians(tilt[1])) @ _rot_x(math.radians(tilt[0]))
     slices = []
+    lows = rig.gantry.light_elevations_deg[0]
     for k, e in enumerate(rig.slices):
+        led = 0 if math.isclose(e.light_elevation_deg, lows) else 1
         sgn = 1.0 if e.camera_rotation == "ccw" else -1.0
         speed = sgn * 360.0 / s.seconds_per_slice * (1 + rng.uniform(-1, 1) * s.motor_speed_error)
         # the operator stops the recording once the arm has come round: a slow motor's video runs
@@ -167,8 +191,10 @@ def build_scene(settings: GantrySettings, rig: Rig) -> Scene:
             entry=e, index=k, speed_deg_s=speed,
             start_phi_v=rig.gantry.start_camera_azimuth_deg + rng.uniform(-1, 1) * s.start_azimuth_error_deg,
             theta_v=e.camera_elevation_deg + rng.uniform(-1, 1) * s.elevation_error_deg,
-            theta_i=e.light_elevation_deg + rng.uniform(-1, 1) * s.elevation_error_deg,
-            led_phi_error=rng.uniform(-1, 1) * s.led_azimuth_error_deg,
+            theta_i=e.light_elevation_deg + rng.uniform(-1, 1) * s.elevation_error_deg
+            + s.led_elevation_offset_deg[led],
+            led_phi_error=rng.uniform(-1, 1) * s.led_azimuth_error_deg + s.led_azimuth_offset_deg[led]
+            + s.arm_offset_error_deg,
             roll_deg=rng.uniform(-1, 1) * s.roll_error_deg,
             aim_mm=tuple(rng.uniform(-1, 1, 2) * s.aim_error_mm),
             jitter=jit, n_frames=n,

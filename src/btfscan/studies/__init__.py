@@ -50,6 +50,7 @@ from btfscan.studies._population import (
     random_texel,
     rig_sample_directions,
 )
+from btfscan.studies._lights import light_errors, light_markdown, light_study, write_light_docs
 from btfscan.studies._process_accuracy import (
     TARGETS as ACCURACY_TARGETS,
     accuracy as process_accuracy,
@@ -76,6 +77,7 @@ from btfscan.studies._samples import (
 )
 
 __all__ = [
+    "light_errors", "light_markdown", "light_study", "write_light_docs",
     "ACCURACY_TARGETS",
     "COMPARE_METHODS",
     "DEFAULT_ALPHAS",

@@ -151,8 +151,62 @@ def _accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- light-study ----------------------------------------------------------------------------------
+
+
+def _light_study(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from btfscan.io import check_output
+    from btfscan.studies import light_markdown, light_study, write_light_docs
+
+    if args.json:
+        check_output(args.json, force=args.force, kind="file")
+    with tempfile.TemporaryDirectory(prefix="btfscan-light-study-") as work:
+        rows = light_study(seeds=args.seeds, arm_offsets=args.arm_offsets, resolution=args.resolution,
+                           stills=args.stills, elevation_offset_deg=tuple(args.elevation_offset),
+                           azimuth_offset_deg=tuple(args.azimuth_offset), arm_offset_error_deg=args.arm_offset_error,
+                           work_dir=work, progress=_say(args))
+    cmd = _recorded("light-study", args)
+    print(light_markdown(rows, command=cmd))
+    if args.json:
+        from btfscan.io import commit_output, prepare_output
+
+        tmp = prepare_output(args.json, force=args.force, kind="file")
+        Path(tmp).write_text(json.dumps(rows, indent=1))
+        print_output(commit_output(tmp, args.json, force=args.force, kind="file"))
+    if args.docs:
+        print_output(write_light_docs(args.docs, rows, command=cmd))
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     from btfscan.studies import DEFAULT_ALPHAS
+
+    ls = subparsers.add_parser(
+        "light-study",
+        help="how well the light calibration recording measures LEDs that are off their nominal directions",
+        description="Draw rigs whose LEDs are off by the given errors, render their light calibration "
+        "recording (a glossy ball on the board, docs/lights.md), estimate the LEDs and compare the light "
+        "directions of every grid image with the truth and with the nominal rig's.",
+    )
+    ls.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="rigs drawn per arm offset (default 0 1 2)")
+    ls.add_argument("--arm-offsets", type=float, nargs="+", default=[90.0, 45.0], metavar="DEG",
+                    help="arm offsets α (default 90 45)")
+    ls.add_argument("--resolution", type=lambda t: tuple(int(v) for v in t.lower().split("x")), default=(1280, 720),
+                    metavar="WxH", help="camera resolution (default 1280x720)")
+    ls.add_argument("--stills", type=int, default=12, help="stills per LED (default 12)")
+    ls.add_argument("--elevation-offset", type=float, nargs=2, default=[1.0, -1.0], metavar=("L1", "L2"),
+                    help="each LED's elevation error in degrees (default 1 -1)")
+    ls.add_argument("--azimuth-offset", type=float, nargs=2, default=[0.5, -0.5], metavar=("L1", "L2"),
+                    help="each LED's azimuth error on its arm in degrees (default 0.5 -0.5)")
+    ls.add_argument("--arm-offset-error", type=float, default=0.3, metavar="DEG",
+                    help="error of the arm offset α in degrees (default 0.3)")
+    ls.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
+    ls.add_argument("--docs", default=None, metavar="FILE", help="write the table into FILE (docs/lights.md)")
+    add_output_options(ls, what="JSON file")
+    ls.set_defaults(func=_light_study)
+    _PARSERS["light-study"] = ls
 
     q = subparsers.add_parser(
         "quality-table",

@@ -133,7 +133,26 @@ def accuracy(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> 
         "delta_e2000_mean": float(prov.get("delta_e2000_mean", np.nan)),
         "stage_times_s": prov.get("stage_times_s", {}),
         "frames_per_slice": int(min(np.unique(np.asarray(cols["slice"]), return_counts=True)[1])),
+        **_light_accuracy(meas, cols, rows, meta, prov),
     }
+
+
+def _light_accuracy(meas, cols, rows, meta, prov) -> dict:
+    """The light directions' angular RMS error, and the light calibration's estimate of each LED
+    against the truth (docs/lights.md), where the slice set and the truth have them."""
+    t1, p1 = np.radians(meas[:, 0]), np.radians(meas[:, 1])
+    t2, p2 = np.radians(cols["theta_i"][rows]), np.radians(cols["phi_i"][rows])
+    c = np.sin(t1) * np.sin(t2) * np.cos(p1 - p2) + np.cos(t1) * np.cos(t2)
+    out = {"light_angle_rms_deg": float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(c, -1, 1))) ** 2))),
+           "light_calibration": prov.get("lights") is not None}
+    est, truth = prov.get("lights"), meta.get("lights")
+    if est and truth:
+        out["led_elevation_errors_deg"] = [float(est["elevations_deg"][k] - truth["leds"][k]["elevation_deg"])
+                                           for k in (0, 1)]
+        out["led_azimuth_errors_deg"] = [float(circular_difference(est["azimuth_offsets_deg"][k],
+                                                                   truth["leds"][k]["azimuth_offset_deg"]))
+                                         for k in (0, 1)]
+    return out
 
 
 #: Markers of the generated accuracy table in a docs page.
