@@ -252,6 +252,20 @@ function program(gl, vs, fs) {
   return { p, u };
 }
 
+// texel layers (half-float RGBA) wrapped as a tile, bilinear and mip-mapped like the CPU renderer's pyramid
+function tiledLayers(gl, w, h, layers, data) {
+  const t = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D_ARRAY, t);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA16F, w, h, layers, 0, gl.RGBA, gl.HALF_FLOAT, data);
+  gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_S, gl.REPEAT);
+  gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_T, gl.REPEAT);
+  gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+  gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MIN_FILTER, gl.LINEAR_MIPMAP_LINEAR);
+  gl.generateMipmap(gl.TEXTURE_2D_ARRAY);
+  return t;
+}
+
 function dataTex(gl, internal, format, type, w, h, data) {
   const t = gl.createTexture();
   gl.bindTexture(gl.TEXTURE_2D, t);
@@ -311,15 +325,7 @@ export class Renderer {
     const eig = tex.arrays.eigen, abr = tex.arrays.abrdf;
     const [G, H, W] = eig.shape;
     if (G > this.maxLayers) throw new Error(`${desc.name}: ${4 * G} components; this page was set up for at most ${4 * this.maxLayers}`);
-    const e = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_2D_ARRAY, e);
-    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA16F, W, H, G, 0, gl.RGBA, gl.HALF_FLOAT, eig.data);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_S, gl.REPEAT);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_T, gl.REPEAT);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MIN_FILTER, gl.LINEAR_MIPMAP_LINEAR);
-    gl.generateMipmap(gl.TEXTURE_2D_ARRAY);
+    const e = tiledLayers(gl, W, H, G, eig.data);
     const [VG, L] = abr.shape;
     const a = dataTex(gl, gl.RGBA16F, gl.RGBA, gl.HALF_FLOAT, L, VG, abr.data);
     this.btfs.push({
@@ -332,15 +338,7 @@ export class Renderer {
     const gl = this.gl;
     const img = tex.arrays.slices, rp = tex.arrays.row_ptr, en = tex.arrays.entries;
     const [S, H, W] = img.shape;
-    const t = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_2D_ARRAY, t);
-    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA16F, W, H, S, 0, gl.RGBA, gl.HALF_FLOAT, img.data);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_S, gl.REPEAT);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_T, gl.REPEAT);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
-    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MIN_FILTER, gl.LINEAR_MIPMAP_LINEAR);
-    gl.generateMipmap(gl.TEXTURE_2D_ARRAY);
+    const t = tiledLayers(gl, W, H, S, img.data);
     const nnz = en.shape[0], eh = Math.max(1, Math.ceil(nnz / 1024));
     const e = new Float32Array(2 * 1024 * eh);
     e.set(en.data);
