@@ -44,19 +44,23 @@ def _make_capture(root: Path, seconds: float, *, codec: str = "mjpeg", container
 
 CODE = (
     "import json, resource, sys, time\n"
-    "from btfscan.process import process_capture, ProcessSettings\n"
+    "from btfscan.process import count_decodes, process_capture, ProcessSettings\n"
     "from btfscan.io import open_imageset\n"
     "cap, out, small = sys.argv[1], sys.argv[2], sys.argv[3] == '1'\n"
     "s = ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48) if small else ProcessSettings()\n"
     "t = time.perf_counter()\n"
-    "p = process_capture(cap, out, progress=False, overwrite=True, settings=s)\n"
+    "with count_decodes() as dc:\n"
+    "    p = process_capture(cap, out, progress=False, overwrite=True, settings=s)\n"
     "wall = time.perf_counter() - t\n"
     "ds = open_imageset(p)\n"
     "ru = resource.getrusage(resource.RUSAGE_SELF)\n"
     "print(json.dumps({'wall_s': wall, 'cpu_s': ru.ru_utime + ru.ru_stime,\n"
     "  'stage_times_s': ds.provenance['stage_times_s'],\n"
     "  'peak_rss_mb': ru.ru_maxrss / 1024, 'images': ds.n_images, 'plane': ds.provenance['plane']['plane'],\n"
-    "  'delta_e2000_mean': ds.provenance['delta_e2000_mean']}))\n"
+    "  'delta_e2000_mean': ds.provenance['delta_e2000_mean'],\n"
+    "  'decodes': {k: dc.total(k) for k in ('scan', 'full', 'info')},\n"
+    "  'most_decodes_of_a_frame': {k: max([max(d.values()) for (n, kk), d in dc.counts.items() if kk == k] or [0])\n"
+    "                              for k in ('scan', 'full')}}))\n"
 )
 
 

@@ -81,21 +81,26 @@ def _store_case(src: pathlib.Path, out: pathlib.Path, method: str, block: int) -
 
 
 def _array_case(src: pathlib.Path, method: str, repeat: int = 2) -> dict:
+    """The in-memory call a user makes: ``reconstruct_array`` from the samples to the full
+    (6561, n, n, 3) float32 array, a fresh output each time (its page faults included), its
+    map's preparation included; the preparation alone is reported beside it."""
     from btfscan.io import open_imageset
-    from btfscan.reconstruct import prepare
+    from btfscan.reconstruct import prepare, reconstruct_array
 
     ds = open_imageset(src)
     x = np.asarray(ds.images[...], np.float32)
+    geo = dict(directions=ds.directions, slice_index=ds.slice_index, slices=ds.slices)
     t0 = time.perf_counter()
-    p = prepare(method, slice_directions=ds.directions, slice_index=ds.slice_index, slices=ds.slices)
+    prepare(method, slice_directions=ds.directions, slice_index=ds.slice_index, slices=ds.slices)
     t_prep = time.perf_counter() - t0
+    reconstruct_array(x[:, :4, :4], method=method, **geo)  # kernels compiled or loaded from the cache
     best, cpu = np.inf, np.inf
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        y = p.apply(x)
+        y = reconstruct_array(x, method=method, **geo)
         best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
         del y
-    return {"prepare_s": t_prep, "apply_s": best, "apply_cpu_s": cpu, "seconds": t_prep + best}
+    return {"prepare_s": t_prep, "seconds": best, "cpu_seconds": cpu}
 
 
 def _memory_write(nbytes: int):
@@ -132,7 +137,7 @@ def run(out_dir: pathlib.Path) -> dict:
                 cases["array_multiplicative"] = _array_case(src, "multiplicative", repeat=1)
                 lim = _memory_write(out_bytes * 4)
                 rows.append(row("reconstruct (linear) 128² in memory", work=Measurement(
-                    cases["array_additive"]["seconds"], cases["array_additive"]["apply_cpu_s"]), limit=lim,
+                    cases["array_additive"]["seconds"], cases["array_additive"]["cpu_seconds"]), limit=lim,
                     limit_name=f"memory write {out_bytes * 4 / 1e9:.2f} GB", goal_s=0.3, must_s=0.5))
             lim = plain_write(out_bytes * 2, tmp)
             cases["store_additive"] = _store_case(src, tmp / f"btf{n}.zarr", "additive", 64)
@@ -141,9 +146,8 @@ def run(out_dir: pathlib.Path) -> dict:
                 c["seconds"], c["cpu_seconds"], c["peak_rss_mb"]), limit=lim,
                 limit_name=f"plain write {out_bytes * 2 / 1e9:.2f} GB", goal_ratio=1.2, must_ratio=1.5))
             for name, c in cases.items():
-                cpu = c.get("cpu_seconds", c.get("apply_cpu_s"))
                 # the machine is shared: CPU seconds over the cores is the wall time it would take idle
-                c["idle_estimate_s"] = cpu / (os.cpu_count() or 1) + c.get("prepare_s", 0.0)
+                c["idle_estimate_s"] = c["cpu_seconds"] / (os.cpu_count() or 1)
                 c["texels"] = n * n
                 c["texels_per_s"] = n * n / c["seconds"]
                 c["ratio_to_paper"] = c["texels_per_s"] / PAPER_TEXELS_PER_S

@@ -3,6 +3,7 @@ processed once per test session."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
@@ -53,6 +54,48 @@ def processed_capture(tmp_path_factory) -> tuple[Path, Path]:
     out = process_capture(cap, root / "s.zarr", report=root / "report",
                           settings=ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48), progress=False)
     return cap, out
+
+
+#: the processing settings of the session's tiny captures (``tiny_capture``)
+TINY_SETTINGS = {"plane_frames_per_slice": 4, "plane_fit_size": 48}
+#: their registered crop (rig.toml ``board.crop_px``): 8 crop pixels per truth texel
+TINY_CROP_PX = 64
+
+
+def _tiny_capture(root: Path, codec: str, container: str, video_range: str, **gantry) -> tuple[Path, Path]:
+    from btfscan.io import load_rig, save_rig
+    from btfscan.process import ProcessSettings, process_capture
+    from btfscan.simulate import GantrySettings, simulate
+
+    cap = simulate("fabric38", root / "cap", settings=GantrySettings(
+        seconds_per_slice=4, fps=15, resolution=(320, 180), truth_size=8, seed=5, workers=1, codec=codec,
+        container=container, video_range=video_range, light_stills=0, **gantry), progress=False)
+    # the owner of the rig chooses the crop's sampling: 64 px over the 22.4-mm crop keeps every
+    # stage and the reconstruction small
+    rig = load_rig(cap / "rig.toml")
+    (cap / "rig.toml").unlink()
+    save_rig(dataclasses.replace(rig, board=dataclasses.replace(rig.board, crop_px=TINY_CROP_PX)), cap / "rig.toml")
+    out = process_capture(cap, root / "s.zarr", settings=ProcessSettings(**TINY_SETTINGS), progress=False, workers=1)
+    return cap, out
+
+
+@pytest.fixture(scope="session")
+def tiny_capture(tmp_path_factory) -> Callable[..., tuple[Path, Path]]:
+    """``tiny_capture(codec, container, video_range, **gantry_settings) -> (capture folder, slice
+    set)``: fabric38 on the virtual gantry in that video format (and those ``GantrySettings``),
+    60 frames a turn at 320×180 without light stills, an 8×8 truth reference and a 64-px crop,
+    processed; each simulated and processed once a session (per worker: tests sharing a capture
+    share an ``xdist_group``)."""
+    made: dict[tuple, tuple[Path, Path]] = {}
+
+    def get(codec: str, container: str, video_range: str, **gantry) -> tuple[Path, Path]:
+        key = (codec, container, video_range, *sorted(gantry.items()))
+        if key not in made:
+            made[key] = _tiny_capture(tmp_path_factory.mktemp(f"tiny-{codec}-{container}-{video_range}"),
+                                      codec, container, video_range, **gantry)
+        return made[key]
+
+    return get
 
 
 #: Debian's chromium (installed by ``make browser``); Playwright drives it, it cannot download its own.

@@ -5,6 +5,7 @@ reconstructed; the errors name the capture folder at fault."""
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +16,10 @@ from btfscan.batch import BTF, RECORD, SLICES, capture_fingerprint, run_batch
 from btfscan.process import ProcessSettings
 from btfscan.reconstruct import reconstruct
 
-#: the settings the session's processed capture was made with (tests/conftest.py)
+#: the settings the session's tiny captures were processed with (tests/conftest.py, TINY_SETTINGS)
 SETTINGS = ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48)
+#: the tiny capture the batch runs on (shared with its end-to-end test in test_video_formats.py)
+FORMAT = ("mjpeg", "avi", "limited")
 
 
 def _assert_same_store(a, b) -> None:
@@ -35,18 +38,36 @@ def _assert_same_store(a, b) -> None:
 
 @pytest.fixture(scope="module")
 def cluster():
+    # two workers of one thread each, as threads of this process: no worker process to start (and
+    # no library to import and kernel cache to load in each); the task stream shows both at work
     from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None,
                       silence_logs=40) as c, Client(c, set_as_default=False) as client:
         yield client
 
 
-@pytest.mark.xdist_group("processed-capture")
-def test_batch_matches_single_runs_and_resumes(processed_capture, cluster, tmp_path, run_cli, capsys):
-    cap, single = processed_capture
+def _linked_copy(src: Path, dst: Path) -> Path:
+    """Another capture folder of the same recording: a symbolic link per file (the stage cache,
+    keyed by the resolved files, holds its stages as it holds the original's)."""
+    for p in sorted(src.rglob("*")):
+        q = dst / p.relative_to(src)
+        if p.is_dir():
+            q.mkdir(parents=True, exist_ok=True)
+        else:
+            q.parent.mkdir(parents=True, exist_ok=True)
+            q.symlink_to(p)
+    return dst
+
+
+@pytest.mark.xdist_group("tiny-mjpeg-avi-limited")
+@pytest.mark.filterwarnings("ignore:Port 8787 is already in use:UserWarning")  # another cluster's dashboard
+def test_batch_matches_single_runs_and_resumes(tiny_capture, cluster, tmp_path, run_cli, capsys):
+    from distributed import get_task_stream
+
+    cap, single = tiny_capture(*FORMAT)
     # a second capture: the same recording in another folder (its own outputs, same results)
-    cap_b = shutil.copytree(cap, tmp_path / "second", copy_function=shutil.copy2)
+    cap_b = _linked_copy(cap, tmp_path / "second")
     ref_btf = reconstruct(single, tmp_path / "single-btf.zarr", progress=False)
     out = tmp_path / "batch"
     # Both captures start from the single run's stage cache, as an interrupted batch would: the
@@ -54,8 +75,11 @@ def test_batch_matches_single_runs_and_resumes(processed_capture, cluster, tmp_p
     for name in (cap.name, "second"):
         shutil.copytree(str(single) + ".work", out / name / (SLICES + ".work"))
     steps = []
-    results = run_batch([cap, cap_b], out, scheduler=cluster, settings=SETTINGS, progress=False,
-                        report=lambda r, step: steps.append((r.capture.name, step, getattr(r, step))))
+    with get_task_stream(cluster) as stream:
+        results = run_batch([cap, cap_b], out, scheduler=cluster, settings=SETTINGS, progress=False,
+                            report=lambda r, step: steps.append((r.capture.name, step, getattr(r, step))))
+    # the two captures were processed at once, one on each worker
+    assert len({t["worker"] for t in stream.data if str(t["key"]).startswith("btfscan-process")}) == 2
     assert [r.folder for r in results] == [out / cap.name, out / "second"]
     assert sorted(steps) == sorted((c, s, "done") for c in (cap.name, "second") for s in ("process", "reconstruct"))
     for r in results:

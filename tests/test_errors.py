@@ -150,6 +150,44 @@ def _case_store_slices_attr(T, tmp):
     return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "'slices'"
 
 
+def _case_reconstruct_overflow(T, tmp):
+    import zarr
+
+    p = _store(T, tmp)
+    images = zarr.open_array(str(p / "images"), mode="r+")
+    images[...] = images[...] * np.float32(1e5)  # slices up to 1e5: beyond float16's 65504 (the BTF's type)
+    return ["reconstruct", str(p), "--out", str(tmp / "b.zarr")], "b.zarr"
+
+
+def _factorised_edit(T, tmp, name: str, values) -> Path:
+    import zarr
+
+    p = shutil.copytree(T.factorised(), tmp / "f.zarr")
+    shutil.rmtree(p / name)
+    zarr.open_group(str(p), mode="a").create_array(name, data=values)
+    return p
+
+
+def _case_factorised_not_finite(T, tmp):
+    import zarr
+
+    a = zarr.open_array(str(T.factorised() / "abrdf_1"), mode="r")[...]
+    a[3, 0] = np.nan
+    p = _factorised_edit(T, tmp, "abrdf_1", a)
+    return ["evaluate", str(p), str(p)], "f.zarr: 'abrdf_1'"
+
+
+def _case_factorised_range(T, tmp):
+    import zarr
+
+    a = zarr.open_array(str(T.factorised() / "abrdf_0"), mode="r")[...]
+    p = _factorised_edit(T, tmp, "abrdf_0", np.full_like(a, 1e30))  # × eigen-images ≈ 1: 1e30, finite
+    e = zarr.open_array(str(p / "eigen_images_0"), mode="r")[...].astype(np.float32)
+    shutil.rmtree(p / "eigen_images_0")
+    zarr.open_group(str(p), mode="a").create_array("eigen_images_0", data=e * np.float32(1e10))  # 1e40: not
+    return ["evaluate", str(p), str(p)], "f.zarr: the products of 'abrdf_0' and 'eigen_images_0'"
+
+
 def _case_out_suffix(T, tmp):
     return ["reconstruct", str(fuzz.tiny_slices(tmp / "t.zarr", size=2, step_deg=90)), "--out",
             str(tmp / "b.store")], "b.store"
@@ -173,6 +211,14 @@ def _case_method_unknown(T, tmp):
 
 def _case_simulate_codec_container(T, tmp):
     return ["simulate", "fabric38", "--out", str(tmp / "c"), "--codec", "mjpeg", "--container", "mts"], "--container mts"
+
+
+def _case_simulate_chart_gain(T, tmp):
+    return ["simulate", "fabric38", "--out", str(tmp / "c"), "--chart-gain", "-1"], "--chart-gain"
+
+
+def _case_simulate_dropped_frames(T, tmp):
+    return ["simulate", "fabric38", "--out", str(tmp / "c"), "--dropped-frames", "0.1"], "--dropped-frames"
 
 
 def _case_utia_missing(T, tmp):
@@ -416,6 +462,9 @@ CASES = [
     Case("store-lost-chunks", _case_store_lost_chunk, match="chunk"),
     Case("store-images-dtype", _case_store_images_dtype, match="float"),
     Case("store-slices-attribute", _case_store_slices_attr),
+    Case("reconstruct-values-overflow", _case_reconstruct_overflow, match="overflow float16.*--dtype float32"),
+    Case("factorised-not-finite", _case_factorised_not_finite, match="not finite"),
+    Case("factorised-range", _case_factorised_range, match="products of .* reach"),
     Case("output-name", _case_out_suffix, match="\\.zarr"),
     Case("output-exists", _case_out_exists, match="force|exists"),
     Case("output-foreign", _case_out_foreign_force),
@@ -452,6 +501,8 @@ CASES = [
     Case("calibration-empty", _case_calibration_empty),
     Case("export-components", _case_export_components, status=2),
     Case("simulate-codec-container", _case_simulate_codec_container, status=2, match="--codec mjpeg"),
+    Case("simulate-chart-gain", _case_simulate_chart_gain, status=2, match=">= 0, got -1"),
+    Case("simulate-dropped-frames", _case_simulate_dropped_frames, status=2, match="--container avi"),
     Case("evaluate-mismatch", _case_evaluate_mismatch),
     Case("material-unknown", _case_material_unknown, match="known materials"),
     Case("view-no-pitch", _case_view_no_pitch, match="physical size"),
@@ -474,6 +525,52 @@ def test_error_names_the_culprit(case, T, tmp_path, run_cli, capsys):
             fh.write(f"{case.code}\t{code}\t{lines[0].replace(str(tmp_path) + '/', '')}\n")
     if case.match:
         assert re.search(case.match, lines[0]), lines[0]
+
+
+@pytest.mark.parametrize("scheduler", [None, "synchronous"])  # the linear pipeline; one task per tile
+def test_reconstruct_overflow_leaves_nothing(T, tmp_path, scheduler):
+    """Reconstructed values beyond float16 (the BTF's default type): the error names the output and
+    its texels, and neither the output nor its ``.partial`` stays; float32 holds the same values."""
+    from btfscan import BtfscanError
+    from btfscan.io import open_imageset
+    from btfscan.reconstruct import reconstruct
+
+    _case_reconstruct_overflow(T, tmp_path)
+    src, out = tmp_path / "s.zarr", tmp_path / "b.zarr"
+    with pytest.raises(BtfscanError, match=r"b\.zarr: texels from row \d+, column \d+: \d+ values \(largest "
+                                           r"[\d.e+]+\) overflow float16 \(at most 65504\); reconstruct with --dtype float32"):
+        reconstruct(src, out, scheduler=scheduler, block=2, progress=False)
+    assert not out.exists() and not (tmp_path / "b.zarr.partial").exists()
+    reconstruct(src, out, scheduler=scheduler, block=2, progress=False, dtype="float32")
+    btf = open_imageset(out).images[...]
+    assert np.isfinite(btf).all() and btf.max() > 65504
+
+
+def test_factorised_reads_large_factors_or_refuses_them(T, tmp_path):
+    """A factorised BTF is read without NumPy warnings: factors ×10⁴ give images ×10⁴ (finite, read
+    as they are); factors whose products could leave float32 are refused with btfscan's error."""
+    import warnings
+
+    import zarr
+
+    from btfscan import BtfscanError
+    from btfscan.io import open_imageset
+
+    big = shutil.copytree(T.factorised(), tmp_path / "big.zarr")
+    for c in range(3):
+        a = zarr.open_array(str(big / f"abrdf_{c}"), mode="r+")
+        a[...] = a[...] * np.float32(1e4)
+    _case_factorised_range(T, tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        want = open_imageset(T.factorised()).texels(slice(None), slice(None)) * np.float32(1e4)
+        got = open_imageset(big).texels(slice(None), slice(None))
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * float(np.abs(want).max()))
+        ds = open_imageset(tmp_path / "f.zarr")
+        with pytest.raises(BtfscanError, match=r"f\.zarr: the products of 'abrdf_0' and 'eigen_images_0' reach"):
+            ds.image(0)
+        with pytest.raises(BtfscanError, match=r"f\.zarr: the products"):
+            ds.sample([0], [0], [0])
 
 
 def test_catalogue_lists_every_case():

@@ -179,3 +179,123 @@ def load_capture_rig(cap):
     from btfscan.io import load_capture
 
     return load_capture(cap).rig
+
+
+# ---------------------------------------------------------------------------------------------
+# the reconstruction of images at off-nominal light elevations (docs/lights.md, "end to end")
+
+#: The rig of docs/lights.md: L1 +1°, L2 −1° in elevation, +0.5°/−0.5° in azimuth on the arm.
+_LED_ERR = {30.0: (1.0, 0.5), 65.0: (-1.0, -0.5)}
+
+
+def _off_nominal_rig(step=15.0):
+    """(true, nominal) direction rows and slice indices of the 8 rig slices at 360/step azimuths
+    each, the true ones with the LED errors of docs/lights.md."""
+    from btfscan.geometry import rig_slices
+
+    slices = rig_slices()
+    pv = np.arange(0.0, 360.0, step)
+    nominal = np.concatenate([s.directions(pv) for s in slices])
+    idx = np.repeat(np.arange(len(slices)), pv.size)
+    true = nominal.copy()
+    for k, s in enumerate(slices):
+        d_el, d_az = _LED_ERR[s.theta_i]
+        true[idx == k, 0] += d_el
+        true[idx == k, 1] = (true[idx == k, 1] + d_az) % 360.0
+    return true, nominal, idx, slices
+
+
+def test_stage_b_interpolates_at_the_recorded_light_elevations():
+    """A value linear in θi and θv, sampled where the LEDs really are (31°/64°), is reproduced at
+    all 6561 targets from its true labels by every slice method (the elevation nodes are the
+    samples' recorded elevations, not the slices' nominal ones); labelled with the nominal 30°/65°
+    it is not."""
+    from btfscan.geometry import btf_directions
+    from btfscan.reconstruct import reconstruct_array
+
+    def lin(d):
+        return np.repeat((1.0 + 0.02 * d[:, 0] + 0.01 * d[:, 2])[:, None, None, None], 3, axis=-1).astype(np.float32)
+
+    true, nominal, idx, slices = _off_nominal_rig()
+    t = btf_directions()
+    x = lin(true)
+    for method in ("additive", "isotropic", "multiplicative"):
+        y = reconstruct_array(x, directions=true, slice_index=idx, slices=slices, method=method)
+        np.testing.assert_allclose(y[:, 0, 0, 0], lin(t)[:, 0, 0, 0], rtol=1e-4)
+        y_nom = reconstruct_array(x, directions=nominal, slice_index=idx, slices=slices, method=method)
+        assert np.abs(y_nom[:, 0, 0, 0] / lin(t)[:, 0, 0, 0] - 1).max() > 0.02
+
+
+@pytest.mark.parametrize("name", ["lambert-white", "iso-glossy"])
+def test_analytic_brdf_off_nominal_is_better_with_the_true_labels(name):
+    """An analytic material sampled at the rig's true (off-nominal) light directions reconstructs
+    better from its true labels than from the nominal ones (by more than 3 dB, with the cosine
+    handling of docs/reconstruction.md, which takes each sample's own θi; the `model` method takes
+    the directions as they are), and close to the nominal rig's own score."""
+    from btfscan.evaluate import image_errors, psnr_from_mse
+    from btfscan.geometry import btf_directions
+    from btfscan.materials import get_material
+    from btfscan.reconstruct import reconstruct_array
+
+    true, nominal, idx, slices = _off_nominal_rig()
+    mat, t = get_material(name), btf_directions()
+    ref = mat.evaluate(t, size=4)
+    x = mat.evaluate(true, size=4)
+    x_nominal_rig = mat.evaluate(nominal, size=4)
+
+    def psnr(samples, labels, method, **kw):
+        y = reconstruct_array(samples, directions=labels, slice_index=idx, slices=slices, method=method, **kw)
+        return float(np.mean(psnr_from_mse(image_errors(ref, y, ssim=False)[0])))
+
+    for method, kw in (("additive", {"cosine": True}), ("isotropic", {"cosine": True}), ("model", {})):
+        p_true, p_nom = psnr(x, true, method, **kw), psnr(x, nominal, method, **kw)
+        assert p_true > p_nom + 3.0, (method, p_true, p_nom)
+        assert p_true > psnr(x_nominal_rig, nominal, method, **kw) - 1.0, method
+
+
+@pytest.mark.xdist_group("processed-capture")
+def test_end_to_end_gap_against_the_rigs_own_sparse_path(processed_capture, tmp_path):
+    """``end_to_end`` compares the processed capture with two sparse paths: the nominal rig's and
+    this rig's own (the material at the true directions of the slice set's images, labelled with
+    them). A slice set that is that ideal path itself, recording the same frames, loses nothing
+    against this rig's path (its gap there is ≈ 0), while its gap
+    against the nominal rig's path is what the rig's own directions cost (a nominal rig in the
+    fixture: its per-slice play and its own frames); the processed capture's labels agree with
+    the true directions."""
+    import zarr
+
+    from btfscan.io import create_imageset
+    from btfscan.materials import get_material
+    from btfscan.studies import end_to_end, true_image_directions
+
+    cap, out = processed_capture
+    ds = open_imageset(out, kind="slices")
+    true = true_image_directions(cap, out)
+    assert true.shape == (ds.n_images, 4)
+    # the labels of the processing against the true directions: the light calibration's target
+    t1, p1, t2, p2 = (np.radians(a) for a in (ds.directions[:, 0], ds.directions[:, 1], true[:, 0], true[:, 1]))
+    ang = np.degrees(np.arccos(np.clip(np.sin(t1) * np.sin(t2) * np.cos(p1 - p2) + np.cos(t1) * np.cos(t2), -1, 1)))
+    assert np.sqrt(np.mean(ang ** 2)) < 0.3 and np.abs(ds.directions[:, 2] - true[:, 2]).max() < 0.2
+    # the ideal processing: this rig's texels at the true directions (each texel the mean of ss² points,
+    # as the reference), each spread over the crop pixels whose centres it covers, which the area
+    # texels average back (exactly but for the pixels that straddle two texels)
+    ref = open_imageset(cap / "truth" / "reference.zarr", kind="btf")
+    n, pitch = ref.width, ref.pixel_pitch_mm
+    ss = min(8, max(1, round(pitch / ds.pixel_pitch_mm)))
+    px = round(n * pitch / ds.pixel_pitch_mm)  # crop pixels under the reference
+    mat = get_material("fabric38", seed=int(load_truth(cap)[0]["material_seed"]))
+    texels = mat.evaluate(true, size=n, pitch_mm=pitch, supersample=ss)
+    cover = ((np.arange(px) + 0.5) * n / px).astype(int)
+    ideal = np.zeros((ds.n_images, ds.height, ds.width, 3), np.float32)
+    i0 = round((ds.width - px) / 2)
+    ideal[:, i0:i0 + px, i0:i0 + px] = texels[:, cover][:, :, cover]
+    with create_imageset(tmp_path / "ideal.zarr", directions=true, height=ds.height, width=ds.width, kind="slices",
+                         sampling="slices", slice_index=ds.slice_index, slices=ds.slices,
+                         pixel_pitch_mm=ds.pixel_pitch_mm, dtype="float32") as w:
+        w.write(0, ideal)
+        w.add_array("frame_index", np.asarray(zarr.open_group(str(ds.path), mode="r")["frame_index"][...]))
+    i = end_to_end(cap, tmp_path / "ideal.zarr", tmp_path / "e2e")
+    assert abs(i["psnr_gap_rig_db"]) < 0.05, i
+    assert i["psnr_gap_db"] == pytest.approx(i["psnr_rig_loss_db"] + i["psnr_gap_rig_db"])
+    assert i["image_rel_rms_rig"] < 0.01
+    # (the processed slice set itself scores below its ideal: tests/test_process_accuracy.py)

@@ -247,3 +247,34 @@ def test_registered_and_options_checked():
         prepare("model", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, residual_method="nope")
     with pytest.raises(BtfscanError):
         prepare("model", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, shrink="sometimes")
+
+
+@pytest.mark.parametrize("shrink", ["r2", "none"])
+def test_output_is_model_plus_interpolated_residual(shrink):
+    # the one-pass output against its definition written out in numpy: κ·model + L·(x − κ·model at
+    # the samples), ≥ 0, κ the fit's R² per texel; 37 texels (not a multiple of the kernel's block)
+    texels = population(5, seed=2, kinds=("ggx", "fibre", "retro", "shadowed", "ward", "lambert", "facet", "glint"))[:37]
+    rng = np.random.default_rng(3)
+    x = (evaluate_population(texels, DIRS) * rng.uniform(0.9, 1.1, (len(DIRS), len(texels), 3))).astype(np.float32)
+    x = x.reshape(len(DIRS), 1, -1, 3)
+    p = prepare("model", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, bound=False, shrink=shrink)
+    lin = prepare("additive", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, extrapolation="constant")
+    params, _ = p.fit(x)
+    m_t = evaluate_model(TARGETS, params).astype(np.float64)
+    m_s = evaluate_model(DIRS, params).astype(np.float64)
+    xs = x.reshape(len(DIRS), -1, 3).astype(np.float64)
+    if shrink == "r2":
+        ss_res = np.sum((xs - m_s) ** 2, axis=(0, 2))
+        ss_tot = np.sum((xs - xs.mean(axis=0)) ** 2, axis=(0, 2))
+        kappa = np.clip(1.0 - ss_res / ss_tot, 0.0, 1.0)[None, :, None]
+    else:
+        kappa = 1.0
+    res = (xs - kappa * m_s).reshape(len(DIRS), -1)
+    ref = np.maximum(kappa * m_t + (lin.matrix @ res).reshape(m_t.shape), 0.0)
+    out = p.apply(x).reshape(ref.shape)
+    assert out.shape == (len(TARGETS), len(texels), 3) and out.dtype == np.float32
+    np.testing.assert_allclose(out, ref, rtol=1e-4, atol=2e-5)
+    # without the residual: the model itself
+    alone = prepare("model", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, bound=False,
+                    residual=False).apply(x).reshape(ref.shape)
+    np.testing.assert_allclose(alone, m_t, rtol=1e-5, atol=1e-6)

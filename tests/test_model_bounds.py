@@ -128,3 +128,24 @@ def test_bound_only_outside_the_measured_range():
     np.testing.assert_array_equal(out[~EXTRAP], _prepared(bound=False).apply(x)[~EXTRAP])
     with pytest.raises(BtfscanError, match="bound_where"):
         _prepared(bound_where="everywhere")
+
+
+def test_fit_confirmed_only_by_the_lobe_tail_is_bounded():
+    # a sharp GGX lobe (roughness 0.05) on a normal tilted by 34.5°: at the unmeasured targets near its
+    # peak, the samples within the half-vector cone lie on the lobe's tail and agree with the fit; they
+    # see almost none of the lobe there, so they do not exempt the fit from the bound
+    tilt, az = math.radians(34.5), math.radians(30.0)
+    normal = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+    tx = [Texel("ggx", {"normal": normal, "albedo": np.full(3, 0.2), "psi": 0.0, "alpha": (0.05, 0.05),
+                        "ks": np.full(3, 0.3), "f0": 0.05})]
+    x, ref = _samples(tx), _truth(tx)
+    free = _prepared(bound=False).apply(x)
+    # the fit is that sharp lobe: unbounded, it puts a highlight 10× above every sample
+    assert float(ref.max()) > 5 * float(x.max()) and float(free[~MEASURED].max()) >= 0.9 * float(ref.max())
+    p = _prepared(bound=True)
+    out, u = p.apply(x), p.extrapolation_bound(x)
+    assert np.all(np.isfinite(u[~MEASURED])) and np.all(np.isinf(u[MEASURED]))
+    assert np.all(np.isfinite(out)) and out.min() >= 0.0
+    assert np.all(out <= u * (1 + 1e-5) + 1e-6)
+    assert float(out[~MEASURED].max()) < 0.9 * float(free[~MEASURED].max())
+    np.testing.assert_array_equal(out[MEASURED], free[MEASURED])

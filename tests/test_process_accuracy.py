@@ -96,11 +96,13 @@ def test_end_to_end_compares_both_reconstructions_with_the_reference(processed_c
     # the slice set replaced by the material itself at the processed directions (a perfect camera
     # without the rig's geometry) scores better against the same reference; the sparse side is the same
     ds = open_imageset(out, kind="slices")
-    ideal = get_material("fabric38").evaluate(ds.directions, size=ds.width, pitch_mm=ds.pixel_pitch_mm)
+    # over the same crop at 64 px: 8×8 points per reference texel, as the area reference itself
+    pitch = ds.pixel_pitch_mm * ds.width / 64
+    ideal = get_material("fabric38").evaluate(ds.directions, size=64, pitch_mm=pitch)
     path = write_imageset(tmp_path / "ideal.zarr", ideal, ds.directions, kind="slices", sampling="slices",
-                          slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=ds.pixel_pitch_mm,
-                          dtype="float32")
-    i = end_to_end(cap, path, tmp_path / "ideal")
+                          slice_index=ds.slice_index, slices=ds.slices, pixel_pitch_mm=pitch, dtype="float32")
+    # (in the same work folder: the area reference, the same for every slice set of the capture, is reused)
+    i = end_to_end(cap, path, tmp_path / "area")
     assert i["psnr_sparse_db"] == pytest.approx(r["psnr_sparse_db"], abs=1e-6)
     assert i["psnr_process_db"] > r["psnr_process_db"] + 0.3, (i, r)
     with pytest.raises(Exception, match="texels"):
@@ -108,5 +110,5 @@ def test_end_to_end_compares_both_reconstructions_with_the_reference(processed_c
     # a folder named like the material in the working directory is not taken for the material
     monkeypatch.chdir(tmp_path)
     (tmp_path / "fabric38").mkdir()
-    again = end_to_end(cap, out, tmp_path / "again")
+    again = end_to_end(cap, out, tmp_path / "area")
     assert again["psnr_sparse_db"] == pytest.approx(r["psnr_sparse_db"], abs=1e-6)

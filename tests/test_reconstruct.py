@@ -321,3 +321,30 @@ def test_reconstruct_stores_method_maps(tmp_path):
         np.testing.assert_allclose(open_imageset(out).images[100], x.mean(axis=0), rtol=1e-6)
     finally:
         registry.pop("test-mean", None)
+
+
+# --- the sparse product of a linear method ----------------------------------------------------
+@pytest.mark.parametrize("h, w", [(5, 29), (1, 1), (2, 64)])
+def test_linear_product_matches_float64_and_is_thread_independent(h, w):
+    """Column counts with partial runs of columns (435 = 6 × 64 + 51), a single column and few
+    columns: the float32 product equals a float64 sparse product within float32 rounding, is
+    bit-identical for 1 and 2 threads and for row ranges, and clamps only when asked."""
+    import scipy.sparse as sp
+
+    from btfscan.reconstruct import LinearPrepared
+
+    rng = np.random.default_rng(3)
+    t, s = 300, 240
+    m = sp.random(t, s, density=40 / s, random_state=4, format="csr", data_rvs=lambda n: rng.normal(0, 1, n))
+    x = rng.uniform(0.0, 1.0, (s, h, w, 3)).astype(np.float32)
+    ref = (m @ x.reshape(s, -1).astype(np.float64)).reshape((t, h, w, 3))
+    p = LinearPrepared(m, clamp=False)
+    y1 = p.apply_rows(x, 0, t, threads=1)
+    y2 = p.apply_rows(x, 0, t, threads=2)
+    assert y1.shape == (t, h, w, 3) and y1.dtype == np.float32
+    assert np.array_equal(y1, y2)
+    scale = abs(m) @ np.abs(x.reshape(s, -1).astype(np.float64))
+    assert np.all(np.abs(y1 - ref).reshape(t, -1) <= 4e-7 * scale + 1e-7)
+    assert np.array_equal(p.apply_rows(x, 17, 123, threads=2), y1[17:123])
+    clamped = LinearPrepared(m, clamp=True).apply(x)
+    assert np.array_equal(clamped, np.maximum(y1, 0.0)) and (y1 < 0).any()

@@ -2,12 +2,15 @@
 full range, BT.601 and BT.709, rotation metadata, variable frame rates (docs/capture-format.md).
 
 Decode-level tests write small videos with PyAV from known RGB frames (their YCbCr computed here,
-independently of btfscan) and check what btfscan decodes; one tiny capture of the virtual gantry
-in H.264/MP4 (limited range) goes through simulate -> process -> accuracy against the truth.
+independently of btfscan) and check what btfscan decodes; tiny captures of the virtual gantry in
+H.264/MP4 and MTS (limited range), HEVC/MOV (full range) and M-JPEG/AVI (limited range) go through
+simulate -> process -> accuracy against the truth, and one whose video lies about its range is
+warned about and overridden by the rig file.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from fractions import Fraction
 
@@ -16,7 +19,7 @@ import numpy as np
 import pytest
 
 from btfscan import BtfscanError
-from btfscan.io import default_rig, rig_from_dict, rig_to_dict
+from btfscan.io import default_rig, open_imageset, rig_from_dict, rig_to_dict
 from btfscan.process import (
     FrameScan,
     VideoInfo,
@@ -212,28 +215,127 @@ def test_range_warning_names_the_slice():
     assert w.startswith("slice x (v.mp4): the video is read as limited range (rig)") and "30 %" in w
 
 
+# end to end: each codec, container and colour range in one tiny capture of the virtual gantry
+# (tests/conftest.py ``tiny_capture``: 320×180, 60 frames a turn, a 64-px crop), simulated,
+# processed and checked against the simulator's truth, each processed once a session
+E2E = [("h264", "mp4", "limited"), ("hevc", "mov", "full"), ("mjpeg", "avi", "limited"), ("h264", "mts", "limited")]
+SUFFIX = {"mp4": ".mp4", "mov": ".mov", "avi": ".avi", "mts": ".mts"}
+#: the H.264/MP4 camera exposes 1.17 EV brighter than the simulator's default: its highlights clip
+#: at 235, where a limited-range camera puts white (the capture the range test below retags)
+BRIGHT = {"exposure_compensation_ev": 0.5}
+GANTRY = {("h264", "mp4", "limited"): BRIGHT}
+
+
+def _group(fmt) -> str:
+    return "tiny-" + "-".join(fmt) + ("-bright" if GANTRY.get(fmt) == BRIGHT else "")
+
+
+def _assert_within_targets(r: dict) -> None:
+    """The processing-accuracy targets of tests/test_process_accuracy.py (docs/processing.md)."""
+    assert r["images"] == 240
+    assert r["theta_v_rms_deg"] < 0.5 and r["phi_v_rms_deg"] < 0.5 and r["corner_rms_px"] < 0.5, r
+    assert r["exposure_residual_pct"] < 2.0 and r["delta_e2000_mean"] < 2.0 and r["height_error_mm"] < 0.1, r
+
+
 @pytest.mark.slow
-def test_h264_capture_is_processed_within_the_targets(tmp_path):
-    from btfscan.process import ProcessSettings, process_capture
-    from btfscan.simulate import GantrySettings, simulate
+@pytest.mark.parametrize("codec,box,rng", [pytest.param(*f, marks=pytest.mark.xdist_group(_group(f))) for f in E2E],
+                         ids=["-".join(f) for f in E2E])
+def test_capture_in_each_format_is_processed_within_the_targets(tiny_capture, codec, box, rng):
     from btfscan.studies import process_accuracy
 
-    cap = simulate("fabric38", tmp_path / "cap", settings=GantrySettings(
-        seconds_per_slice=4, fps=15, resolution=(480, 270), truth_size=8, seed=5, workers=1, codec="h264",
-        container="mp4", light_stills=0), progress=False)  # one process, no light stills: the least CPU
-    assert sorted(p.suffix for p in (cap / "videos").iterdir()) == [".mp4"] * 8
+    cap, out = tiny_capture(codec, box, rng, **GANTRY.get((codec, box, rng), {}))
+    assert sorted(p.suffix for p in (cap / "videos").iterdir()) == [SUFFIX[box]] * 8
     with open(cap / "truth" / "truth.toml", "rb") as fh:  # the truth records the camera's format
         truth = tomllib.load(fh)["settings"]
-    assert (truth["codec"], truth["container"], truth["video_range"]) == ("h264", "mp4", "auto")
-    info = video_info(cap / "videos" / "axial_30_30.mp4")
-    assert (info.codec, info.colour_range, info.colour_matrix, info.colour_source) == ("h264", "limited", "bt709",
-                                                                                       "tag/tag")
-    out = process_capture(cap, tmp_path / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4,
-                                                                            plane_fit_size=48), progress=False)
+    assert (truth["codec"], truth["container"], truth["video_range"]) == (codec, box, rng)
+    info = video_info(next((cap / "videos").iterdir()))
+    matrix = "bt601" if codec == "mjpeg" else "bt709"  # the simulator's camera: the codec's usual matrix
+    assert (info.codec, info.colour_range, info.colour_matrix, info.colour_source) == (codec, rng, matrix, "tag/tag")
     r = process_accuracy(cap, out)
-    assert r["images"] == 240
-    assert r["theta_v_rms_deg"] < 0.5 and r["phi_v_rms_deg"] < 0.5 and r["corner_rms_px"] < 0.5
-    assert r["exposure_residual_pct"] < 2.0 and r["delta_e2000_mean"] < 2.0 and r["height_error_mm"] < 0.1
+    _assert_within_targets(r)
+    assert not [w for w in open_imageset(out).provenance["warnings"] if "is read as" in w]
+
+
+def _linked_variant(cap0, out0, tmp):
+    """(capture, output) of a copy of a processed capture: every file a link to the original's
+    (so the stage cache, keyed by the resolved files, holds the slices left as they were), the
+    output starting from a copy of the original run's stage cache."""
+    import shutil
+
+    cap = tmp / "cap"
+    for p in sorted(cap0.rglob("*")):
+        q = cap / p.relative_to(cap0)
+        if p.is_dir():
+            q.mkdir(parents=True, exist_ok=True)
+        else:
+            q.parent.mkdir(parents=True, exist_ok=True)
+            q.symlink_to(p)
+    out = tmp / "s.zarr"
+    shutil.copytree(str(out0) + ".work", str(out) + ".work")
+    return cap, out
+
+
+def _retag(path, tag_range: str):
+    """Replace the video at ``path`` (a link) by the same YCbCr samples, losslessly re-encoded as
+    H.264 and tagged ``tag_range``: a camera that writes one range and tags the other."""
+    from av.video.reformatter import ColorRange
+
+    src = path.resolve()
+    path.unlink()
+    with av.open(str(src)) as c, av.open(str(path), "w", format="mp4") as o:
+        st = c.streams.video[0]
+        ost = o.add_stream("libx264", rate=st.average_rate)
+        ost.width, ost.height, ost.pix_fmt = st.width, st.height, "yuv420p"
+        ost.options = {"qp": "0", "preset": "ultrafast"}  # lossless: the samples stay the camera's
+        ost.codec_context.color_range = ColorRange.JPEG if tag_range == "full" else ColorRange.MPEG
+        ost.codec_context.colorspace = st.codec_context.colorspace
+        for i, f in enumerate(c.decode(st)):
+            assert f.format.name == "yuv420p"
+            vf = av.VideoFrame.from_ndarray(f.to_ndarray(), format="yuv420p")
+            vf.pts, vf.color_range, vf.colorspace = i, ost.codec_context.color_range, f.colorspace
+            for pkt in ost.encode(vf):
+                o.mux(pkt)
+        for pkt in ost.encode():
+            o.mux(pkt)
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group(_group(("h264", "mp4", "limited")))
+def test_a_capture_whose_video_lies_about_its_range_is_warned_about_and_overridden(tiny_capture, tmp_path):
+    """End to end: one slice's limited-range video tagged full range is processed with a warning
+    that names the slice and the rig-file field; with ``camera.range = "limited"`` in rig.toml the
+    same capture is processed without it and gives the honest capture's slice set.
+
+    The capture is the bright H.264/MP4 one (``BRIGHT``): highlights clipped at 235 are the one
+    thing that tells such a stream from a full-range one (a video whose luma stays well inside
+    16–235 reads plausibly either way)."""
+    from btfscan.io import load_rig, save_rig
+    from btfscan.process import ProcessSettings, process_capture
+
+    cap0, out0 = tiny_capture("h264", "mp4", "limited", **BRIGHT)
+    honest = open_imageset(out0)
+    assert not [w for w in honest.provenance["warnings"] if "is read as" in w]
+    cap, out = _linked_variant(cap0, out0, tmp_path)
+    lying = "diagonal_30_30"
+    _retag(cap / "videos" / f"{lying}.mp4", "full")
+    assert video_info(cap / "videos" / f"{lying}.mp4").colour_range == "full"
+    settings = ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48)  # as tiny_capture's
+    got = open_imageset(process_capture(cap, out, settings=settings, progress=False, workers=1))
+    (w,) = [w for w in got.provenance["warnings"] if "is read as" in w]
+    assert w.startswith(f"slice {lying} ({lying}.mp4): the video is read as full range (tag)") and "camera.range" in w
+    want = np.asarray(honest.images[...], np.float32)
+    k = [s.name for s in honest.slices].index(lying)
+    grey = np.abs(np.asarray(got.images[...], np.float32) - want)
+    assert grey[got.slice_index == k].mean() > 0.005  # read as full range, its images are not the honest ones
+    # the rig file overrides the tag: no warning, the honest capture's slice set
+    rig = load_rig(cap / "rig.toml")
+    (cap / "rig.toml").unlink()
+    save_rig(dataclasses.replace(rig, camera=dataclasses.replace(rig.camera, range="limited")), cap / "rig.toml")
+    fixed = open_imageset(process_capture(cap, tmp_path / "fixed.zarr", settings=settings, progress=False, workers=1))
+    assert not [w for w in fixed.provenance["warnings"] if "is read as" in w]
+    diff = np.abs(np.asarray(fixed.images[...], np.float32) - want)
+    assert diff.max() < 1e-3, diff.max()
 
 
 def test_plane_fit_projects_as_opencv_does():

@@ -445,16 +445,41 @@ class FactorisedImageSet(StoreMetadata):
         self._cache: list[NDArray[np.float32]] | None = None
         self.colour_matrix = np.asarray(self.attrs["colour_space"]["matrix"], dtype=np.float64)
         self.images = FactorisedImages(self)
+        if not np.isfinite(self.directions).all():
+            bad = int(np.nonzero(~np.isfinite(self.directions).all(axis=1))[0][0])
+            raise BtfscanError(f"{path}: 'directions' row {bad} is not finite ({self.directions[bad].tolist()})")
+        for c, a in enumerate(self.abrdf):
+            _check_factor(path, f"abrdf_{c}", a)
+
+    def _check_range(self, eigen: list[NDArray[np.float32]]) -> None:
+        """Refuse factors whose products could leave float32: the largest |value| any image can take,
+        Σ_c |M|_c · Σ_k max_n |A_c[n, k]| · max_texel |E_c[..., k]|, must stay below float32's maximum
+        (a damaged or foreign store; the stored BTF's own values are far below)."""
+        per_channel = np.zeros(3)
+        for c in range(3):
+            _check_factor(self.path, f"eigen_images_{c}", eigen[c])
+            a = np.abs(self.abrdf[c]).max(axis=0, initial=0).astype(np.float64)
+            e = np.abs(eigen[c]).reshape(-1, eigen[c].shape[-1]).max(axis=0, initial=0).astype(np.float64)
+            per_channel[c] = float(a @ e) if a.size else 0.0
+        # the products pass through the colour matrix row by row: bound each output channel
+        largest = float(np.max(np.abs(self.colour_matrix.T) @ per_channel))
+        if not largest < FACTOR_RANGE:
+            c = int(np.argmax(per_channel))
+            raise BtfscanError(f"{self.path}: the products of 'abrdf_{c}' and 'eigen_images_{c}' reach {largest:.3g}, "
+                               f"beyond float32 images (at most {FACTOR_RANGE:.3g}); the store is damaged: "
+                               "write the factorised BTF again (btfscan compress)")
 
     @property
     def eigen_images(self) -> list[NDArray[np.float32]]:
         """Per opponent channel the eigen-images (H, W, K_c) as float32 (loaded once)."""
         if self._cache is None:
             try:
-                self._cache = [np.asarray(e[...], dtype=np.float32) for e in self._eigen]
+                eigen = [np.asarray(e[...], dtype=np.float32) for e in self._eigen]
             except Exception as exc:  # a damaged chunk: zarr and its codecs raise several types
                 raise BtfscanError(f"{self.path}: eigen-images unreadable ({type(exc).__name__}: {exc}); "
                                    "write the factorised BTF again") from None
+            self._check_range(eigen)
+            self._cache = eigen
         return self._cache
 
     shape = property(lambda self: (int(self.directions.shape[0]), int(self.attrs["height"]), int(self.attrs["width"]), 3))
@@ -514,6 +539,19 @@ class FactorisedImageSet(StoreMetadata):
 
         arr = da.from_array(self.images, chunks=self.images.chunks if chunks is None else chunks, asarray=False)
         return arr
+
+
+#: The largest |value| a factorised BTF's images may reach: float32's maximum with a margin of 10³
+#: for the rounding of the float32 sums.
+FACTOR_RANGE = float(np.finfo(np.float32).max) / 1e3
+
+
+def _check_factor(path: Path, name: str, a: NDArray) -> None:
+    """A stored factor must be finite (NaN or ±inf would spread through every image of its channel)."""
+    bad = ~np.isfinite(a)
+    if bad.any():
+        raise BtfscanError(f"{path}: '{name}' holds {int(bad.sum())} values that are not finite; expected "
+                           "finite factors: the store is damaged, write the factorised BTF again (btfscan compress)")
 
 
 def open_factorised(path: Path, group: zarr.Group) -> FactorisedImageSet:

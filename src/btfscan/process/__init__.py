@@ -5,7 +5,9 @@ Stages, each a pure function usable on its own:
 
 - frames: :func:`scan_video`, :func:`select_frames`, :func:`decode_frames`, :func:`fit_rotation`;
   the videos cameras write (H.264, HEVC, M-JPEG; colour range and matrix, rotation, timestamps):
-  :func:`video_info`, :func:`iter_frames`, :func:`range_warnings`, :class:`VideoColour`
+  :func:`video_info`, :func:`iter_frames`, :func:`range_warnings`, :class:`VideoColour`; each
+  frame decoded once: :class:`GridCandidates` (frames an inter-frame video's scan keeps),
+  :func:`plane_frame_picks`, :func:`count_decodes` (how often each frame was decoded)
 - calibration: :func:`calibrate_camera`, :class:`Undistorter`
 - registration: :func:`detect_border`, :func:`solve_pose`, :func:`projection_map`,
   :func:`fit_sample_plane` (PCA-compression criterion)
@@ -38,16 +40,20 @@ from btfscan.process._lights import (
     nearest_point,
 )
 from btfscan.process._frames import (
+    DecodeCounts,
     FrameScan,
     FrameSelection,
+    GridCandidates,
     RotationModel,
     VideoInfo,
+    count_decodes,
     decode_frames,
     fit_rotation,
     grid_window,
     iter_frames,
     nominal_rotation,
     outlier_frames,
+    plane_frame_picks,
     range_warnings,
     scan_video,
     select_frames,
@@ -103,5 +109,5 @@ __all__ = [
     "sample_frame_rotation", "scan_video", "select_frames", "solve_pose", "texel_grid_mm", "video_info",
     "view_angles", "warp", "window_weights",
     "VideoColour", "frame_rgb", "iter_frames", "range_warnings", "resolve_colour", "variable_rate",
-    "outlier_frames",
+    "outlier_frames", "DecodeCounts", "GridCandidates", "count_decodes", "plane_frame_picks",
 ]

@@ -313,7 +313,7 @@ def _check_video(c: CaptureCheck, rig, k: int, entry, path: Path) -> VideoCheck:
         c.add("check-video-size", path,
               f"slice {entry.name}: the video is {info.width}×{info.height}, rig.toml camera.resolution "
               f"says {W}×{H}; record every slice at one resolution and write it in camera.resolution")
-    if abs(info.fps - cam.fps) > 0.01 * cam.fps:
+    if not info.runs_at(cam.fps):
         c.add("check-video-frame-rate", path,
               f"slice {entry.name}: the video runs at {info.fps:g} fps, rig.toml camera.fps says "
               f"{cam.fps:g}; record every slice at one frame rate and write it in camera.fps")

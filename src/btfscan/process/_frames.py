@@ -15,7 +15,7 @@ rotation model runs on each frame's time (:attr:`FrameScan.positions`), not its 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, MutableMapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -27,8 +27,75 @@ from tqdm import tqdm
 from btfscan._errors import BtfscanError
 from btfscan.process._video import VideoColour, frame_luma, frame_rgb, open_video, resolve_colour, rotate
 
+
+class DecodeCounts:
+    """How often the decoder returned each frame while :func:`count_decodes` was active: a
+    mapping ``(file name, kind) -> {frame timestamp: count}``, ``kind`` being ``"scan"`` (the
+    measuring pass over every frame), ``"full"`` (full-resolution frames for the later stages,
+    lead-in frames after a seek included) or ``"info"`` (the first frame, read by
+    :func:`video_info` for its display rotation)."""
+
+    def __init__(self):
+        import threading
+
+        self._lock = threading.Lock()
+        self.counts: dict[tuple[str, str], dict[int, int]] = {}
+
+    def add(self, path, kind: str, key: int) -> None:
+        with self._lock:
+            d = self.counts.setdefault((Path(path).name, kind), {})
+            d[key] = d.get(key, 0) + 1
+
+    def per_frame(self, name: str, kind: str | None = None) -> dict[int, int]:
+        """Decodes of each frame (by timestamp) of the file ``name``, of one ``kind`` or all together."""
+        out: dict[int, int] = {}
+        for (n, k), d in self.counts.items():
+            if n == name and (kind is None or k == kind):
+                for k, v in d.items():
+                    out[k] = out.get(k, 0) + v
+        return out
+
+    def total(self, kind: str | None = None) -> int:
+        """Frames decoded, of one ``kind`` or all."""
+        return sum(sum(d.values()) for (n, k), d in self.counts.items() if kind is None or k == kind)
+
+
+_COUNTERS: list[DecodeCounts] = []
+
+
+class count_decodes:  # noqa: N801 - used as a function: ``with count_decodes() as c:``
+    """Context manager counting the frames the video decoder returns (:class:`DecodeCounts`),
+    in every thread, for tests and profiles of the decode-once rule (``docs/processing.md``).
+
+    >>> with count_decodes() as c:
+    ...     pass
+    >>> c.total()
+    0
+    """
+
+    def __enter__(self) -> DecodeCounts:
+        self.counts = DecodeCounts()
+        _COUNTERS.append(self.counts)
+        return self.counts
+
+    def __exit__(self, *exc) -> None:
+        _COUNTERS.remove(self.counts)
+
+
+def _counted(path, kind: str, frames):
+    """``frames`` (an iterator of decoded frames) passed through, each counted while a
+    :func:`count_decodes` is active."""
+    for fr in frames:
+        if _COUNTERS:
+            key = -1 if fr.pts is None else int(fr.pts)
+            for c in _COUNTERS:
+                c.add(path, kind, key)
+        yield fr
+
+
 #: Codecs whose every frame is a key frame: packets can be skipped without decoding.
-_INTRA_CODECS = {"mjpeg", "ljpeg", "jpegls", "png", "rawvideo", "ffv1", "huffyuv", "ffvhuff", "utvideo", "prores"}
+INTRA_CODECS = _INTRA_CODECS = {"mjpeg", "ljpeg", "jpegls", "png", "rawvideo", "ffv1", "huffyuv", "ffvhuff",
+                                "utvideo", "prores"}
 _LOWRES_CODECS = {"mjpeg"}  # FFmpeg decoders that honour the "lowres" option
 _SEEK_FRAMES = 8  # frames an inter-frame decoder would rather decode than seek past (a seek flushes it)
 
@@ -49,6 +116,18 @@ class VideoInfo:
     colour_matrix: str = "bt601"  # 'bt601' | 'bt709'
     colour_source: str = "default"  # where range/matrix came from: 'tag', 'rig' or 'default'
     container: str = ""  # the container format FFmpeg found ('avi', 'mov,mp4,...', 'mpegts')
+    # the stream's base rate (FFmpeg's r_frame_rate): the camera's nominal rate where frames were
+    # dropped (a variable frame rate, whose mean rate ``fps`` is lower); 0 if unknown
+    nominal_fps: float = 0.0
+
+    def runs_at(self, fps: float, *, tolerance: float = 0.01) -> bool:
+        """Whether the video was recorded at ``fps`` (its mean rate or, where the rate varies, its
+        nominal one, within ``tolerance``).
+
+        >>> VideoInfo("v.mp4", 64, 48, 13.5, 54, "h264", nominal_fps=15.0).runs_at(15)
+        True
+        """
+        return any(f > 0 and abs(f - fps) <= tolerance * fps for f in (self.fps, self.nominal_fps))
 
     @property
     def colour(self) -> VideoColour:
@@ -140,9 +219,11 @@ def video_info(path: str | os.PathLike, *, colour_range: str = "auto", colour_ma
             raise BtfscanError(f"{path}: the video stream has no decodable codec or frame size (corrupt header?)")
         rate = st.average_rate or st.base_rate or st.guessed_rate
         fps = float(rate) if rate else 0.0
+        base = st.base_rate or st.guessed_rate
+        nominal = float(base) if base and 0 < float(base) <= 1000 else 0.0
         rotation = 0
         try:
-            for frame in container.decode(st):
+            for frame in _counted(path, "info", container.decode(st)):
                 rotation = int(round(float(frame.rotation or 0) / 90.0)) * 90 % 360
                 break
         except Exception as exc:
@@ -152,7 +233,7 @@ def video_info(path: str | os.PathLike, *, colour_range: str = "auto", colour_ma
         if rotation in (90, 270):
             w, h = h, w
         return VideoInfo(str(path), w, h, fps, int(st.frames or 0), str(cc.name), rotation, colour.range,
-                         colour.matrix, colour.source, str(container.format.name))
+                         colour.matrix, colour.source, str(container.format.name), nominal)
     finally:
         container.close()
 
@@ -165,6 +246,7 @@ def scan_video(
     progress: bool = True,
     label: str | None = None,
     info: VideoInfo | None = None,
+    candidates: GridCandidates | None = None,
 ) -> FrameScan:
     """Decode every frame at reduced size and measure brightness, sharpness and saturation.
 
@@ -173,7 +255,9 @@ def scan_video(
     Brightness is full-range luma (the stream's range undone), and each frame's time comes from
     its timestamp. A video that stops decoding part-way (truncated) raises a :class:`BtfscanError`
     naming the first frame that could not be read. ``info``: the video's :func:`video_info`
-    (read here if not given).
+    (read here if not given). ``candidates``: for inter-frame codecs, whose every frame this pass
+    decodes at full size, the :class:`GridCandidates` that keep the frames the frame choice may
+    take (so that they are not decoded twice).
     """
     info = info or video_info(path)
     colour = info.colour
@@ -197,7 +281,7 @@ def scan_video(
     bar = tqdm(total=info.n_frames or None, desc=f"scan {label or Path(path).name}", unit="frame",
                disable=None if progress else True, leave=False)
     try:
-        for frame, damaged in _scan_decode(container, st, corrupt):
+        for frame, damaged in _scan_decode(container, st, corrupt, path):
             y = frame_luma(frame)
             if not decoder_reduces and reduce > 1:
                 y = cv2.resize(y, (y.shape[1] // reduce, y.shape[0] // reduce), interpolation=cv2.INTER_AREA)
@@ -224,6 +308,8 @@ def scan_video(
             if damaged is not None:  # the lenient decoder's frame carries no timing: the packet's
                 times[-1] = float(damaged.pts * st.time_base) if damaged.pts is not None and st.time_base else np.nan
                 pts[-1], keys[-1] = (-1 if damaged.pts is None else int(damaged.pts)), True
+            elif candidates is not None and not decoder_reduces:
+                candidates.offer(len(bright) - 1, frame, bright[-1], sharp[-1], sat[-1], time=times[-1] - times[0])
             bar.update(1)
     except BtfscanError:
         raise
@@ -292,7 +378,7 @@ def outlier_frames(step: ArrayLike, skip: ArrayLike) -> NDArray[np.int64]:
     return j[hit].astype(np.int64)
 
 
-def _scan_decode(container, st, corrupt: list[int]) -> Iterator[tuple[object, object | None]]:
+def _scan_decode(container, st, corrupt: list[int], path) -> Iterator[tuple[object, object | None]]:
     """``(frame, damaged packet or None)`` of every frame of the scan. An intra-only stream
     (M-JPEG) is decoded packet by packet with FFmpeg's error detection on (``err_detect=explode``):
     a frame whose data is damaged — which the decoder would otherwise conceal silently, a wrong
@@ -301,7 +387,7 @@ def _scan_decode(container, st, corrupt: list[int]) -> Iterator[tuple[object, ob
     decoded as they come (threads on)."""
     if st.codec_context.name not in _INTRA_CODECS:
         st.thread_type = "AUTO"
-        for fr in container.decode(st):
+        for fr in _counted(path, "scan", container.decode(st)):
             yield fr, None
         return
     opts = dict(st.codec_context.options or {})
@@ -322,7 +408,7 @@ def _scan_decode(container, st, corrupt: list[int]) -> Iterator[tuple[object, ob
             frames, damaged = lenient.decode(pkt), pkt
             if frames:
                 corrupt.append(n)
-        for fr in frames[:1]:
+        for fr in _counted(path, "scan", frames[:1]):
             yield fr, damaged
             n += 1
 
@@ -349,6 +435,105 @@ def range_warnings(scan: FrameScan, label: str) -> list[str]:
         return [f"{label}: the video is read as limited range ({how}) but {100 * outside:.0f} % of its luma "
                 f"lies outside 16–235; it looks like full range: {fix}"]
     return []
+
+
+class GridCandidates:
+    """The full-size frames a scan keeps for the frame choice (paper §IV-C; ``docs/processing.md``).
+
+    An inter-frame video (H.264, HEVC) is decoded at full size by the scan anyway; rather than
+    decode the chosen frames a second time, the scan offers each frame here and keeps, within
+    each window of ±``window`` frames around the frame nominally at a grid azimuth (``centres``),
+    the ``per_window`` sharpest usable ones (brightness ≥ ``dark``, saturated share ≤
+    ``saturated``, as :func:`usable_frames`): the grid frame is the sharpest usable frame of its
+    window not taken as bright or specular, so with ``per_window`` above the frames those can
+    take it is among them. Memory stays bounded: at most ``len(centres) × per_window`` frames.
+    Frames not kept (the bright and specular ones, windows moved by the fitted rotation) are
+    decoded as before.
+
+    >>> c = GridCandidates([10], 2, per_window=2)
+    >>> for k, sharp in [(7, 5.0), (8, 1.0), (9, 3.0), (10, 2.0), (12, 4.0)]:
+    ...     c.offer(k, f"frame {k}", 50.0, sharp, 0.0)
+    >>> sorted(c.frames)
+    [9, 12]
+    """
+
+    def __init__(self, centres: ArrayLike, window: int, *, per_window: int = 4, dark: float = 3.0,
+                 saturated: float = 0.5, rate: float = 0.0, slack: int = 0):
+        import heapq
+
+        self._heapq = heapq
+        self.rate = float(rate)  # > 0: frames are placed by their time × rate (a variable frame rate)
+        slack = int(slack) if self.rate > 0 else 0
+        self.per_window = max(1, int(per_window)) + 2 * slack
+        self.dark, self.saturated = float(dark), float(saturated)
+        self._windows: dict[int, list[int]] = {}  # frame (or place) -> windows it lies in
+        for w, c in enumerate(np.asarray(centres, np.int64).ravel().tolist()):
+            for k in range(max(0, c - int(window) - slack), c + int(window) + slack + 1):
+                self._windows.setdefault(k, []).append(w)
+        self._heaps: list[list[tuple[float, int]]] = [[] for _ in range(int(np.size(centres)))]
+        self._owners: dict[int, int] = {}
+        self.frames: dict[int, object] = {}
+
+    @classmethod
+    def for_selection(cls, rotation: RotationModel, *, n_frames: int, step_deg: float, window: int, n_bright: int,
+                      specular_offset_deg: float, min_separation_deg: float = 10.0, dark: float = 3.0,
+                      saturated: float = 0.5, rate: float = 0.0) -> GridCandidates:
+        """The candidates of :func:`select_frames`' first round with these settings at the nominal
+        ``rotation``: enough per window for the bright and specular frames that can lie in it.
+        ``rate`` > 0 (a video whose mean rate is below its nominal one: frames were dropped)
+        places each frame by its time × ``rate`` as the choice does (:attr:`FrameScan.positions`),
+        with windows wider by a frame on each side and as many more frames kept."""
+        dpf = abs(rotation.deg_per_frame)
+        centres = np.minimum(np.rint(rotation.frame_of(np.arange(0.0, 360.0 - 1e-9, step_deg), n_frames=n_frames)),
+                             n_frames - 1).astype(np.int64)
+        span = 2 * window + 1 + 2 * (int(np.ceil(specular_offset_deg / dpf)) + 1)
+        sep = int(np.ceil(min_separation_deg / dpf))
+        bright_in = min(int(n_bright), -(-span // (sep + 1)))
+        return cls(centres, window, per_window=min(2 * window + 1, 1 + 3 * bright_in), dark=dark,
+                   saturated=saturated, rate=rate, slack=1 if rate > 0 else 0)
+
+    @property
+    def capacity(self) -> int:
+        """The most frames kept at once."""
+        return len(self._heaps) * self.per_window
+
+    def offer(self, k: int, frame, brightness: float, sharpness: float, saturated: float,
+              time: float | None = None) -> None:
+        """Frame ``k`` (decoded, full size) with its scan measurements (``time``: from the first
+        frame, s): kept if it is among the sharpest usable frames of a window it lies in (ties:
+        the earlier frame, as :func:`select_frames` chooses)."""
+        place = int(round(time * self.rate)) if self.rate > 0 and time is not None and np.isfinite(time) else int(k)
+        wins = self._windows.get(place)
+        if not wins or brightness < self.dark or saturated > self.saturated:
+            return
+        key = (float(sharpness), -int(k))
+        for w in wins:
+            heap = self._heaps[w]
+            self._heapq.heappush(heap, key)
+            self._owners[int(k)] = self._owners.get(int(k), 0) + 1
+            if len(heap) > self.per_window:
+                self._release(-self._heapq.heappop(heap)[1])
+        if self._owners.get(int(k), 0) > 0:
+            self.frames[int(k)] = frame
+
+    def _release(self, k: int) -> None:
+        self._owners[k] -= 1
+        if self._owners[k] <= 0:
+            del self._owners[k]
+            self.frames.pop(k, None)
+
+
+def plane_frame_picks(roles: list[str], n: int) -> list[int]:
+    """Positions in a slice's frame choice (its ``roles``) of the ``n`` grid frames the sample
+    plane fit reads (``ProcessSettings.plane_frames_per_slice``), spread over the turn.
+
+    >>> plane_frame_picks(["bright", "grid", "grid", "grid", "grid"], 2)
+    [1, 4]
+    """
+    grid = [i for i, r in enumerate(roles) if r == "grid"]
+    if not grid:
+        return []
+    return [grid[j] for j in np.linspace(0, len(grid) - 1, n).astype(int)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -624,7 +809,8 @@ def window_weights(offset: ArrayLike, half_width: float) -> NDArray[np.float64]:
 
 def iter_frames(
     path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None,
-    info: VideoInfo | None = None, scan: FrameScan | None = None,
+    info: VideoInfo | None = None, scan: FrameScan | None = None, kept: Mapping[int, object] | None = None,
+    retain: MutableMapping[int, object] | None = None,
 ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
     """Yield ``(index, uint8 (H, W, 3) RGB)`` for the given frame indices at full resolution, in
     file order, one frame in memory at a time: upright (the display rotation applied) and in
@@ -633,30 +819,38 @@ def iter_frames(
     wanted packets are decoded; for inter-frame codecs (H.264, HEVC) with the ``scan``'s
     timestamps and key frames, the decoder starts at the key frame before each wanted frame
     (skipping the groups of pictures in between) and decodes forward, else from the start.
+
+    ``kept``: decoded frames (PyAV frames by index) an earlier pass kept, e.g. the scan's
+    candidates (:class:`GridCandidates`): those are converted, not decoded again. ``retain``:
+    each wanted frame decoded here is also stored in it (by index), for a later stage.
     Raises :class:`BtfscanError` naming the frames that could not be read."""
     want = sorted(set(int(k) for k in np.asarray(frames, dtype=np.int64).ravel()))
     if not want:
         return
     info = info or (scan.info if scan is not None else video_info(path))
     colour, rotation = info.colour, info.rotation
-    container = _open(path)
-    st = container.streams.video[0]
-    intra = st.codec_context.name in _INTRA_CODECS
-    seek = (not intra and scan is not None and scan.pts is not None and scan.keyframes is not None
-            and len(scan.pts) == scan.n_frames)
-    if not intra:
-        st.thread_type = "AUTO"
+    have = sorted(k for k in want if kept is not None and k in kept)
+    todo = [k for k in want if kept is None or k not in kept]
     seen: set[int] = set()
     bar = tqdm(total=len(want), desc=f"decode {label or Path(path).name}", unit="frame",
                disable=None if progress else True, leave=False)
+    container = _open(path) if todo else None
     try:
-        if intra:
-            source = _intra_frames(container, st, want, path)
-        elif seek:
-            source = _seek_frames(container, st, want, scan, path)
-        else:
-            source = _sequential_frames(container, st, want, path)
-        for idx, fr in source:
+        source: Iterator = iter(())
+        if todo:
+            st = container.streams.video[0]
+            intra = st.codec_context.name in _INTRA_CODECS
+            seek = (not intra and scan is not None and scan.pts is not None and scan.keyframes is not None
+                    and len(scan.pts) == scan.n_frames)
+            if not intra:
+                st.thread_type = "AUTO"
+            if intra:
+                source = _intra_frames(container, st, todo, path)
+            elif seek:
+                source = _seek_frames(container, st, todo, scan, path)
+            else:
+                source = _sequential_frames(container, st, todo, path)
+        for idx, fr in _merged(have, kept, source, retain):
             try:
                 arr = frame_rgb(fr, colour, rotation=rotation)
             except Exception as exc:
@@ -666,11 +860,27 @@ def iter_frames(
             yield idx, arr
     finally:
         bar.close()
-        container.close()
+        if container is not None:
+            container.close()
     missing = sorted(set(want) - seen)
     if missing:
         n = scan.n_frames if scan is not None else "fewer"
         raise BtfscanError(f"{path}: frames {missing[:5]} could not be decoded (the video has {n} frames)")
+
+
+def _merged(have: list[int], kept, source, retain):
+    """(index, frame) of the kept frames ``have`` and of the decoded ``source``, in file order;
+    decoded frames are stored in ``retain`` as they pass."""
+    i = 0
+    for idx, fr in source:
+        while i < len(have) and have[i] < idx:
+            yield have[i], kept[have[i]]
+            i += 1
+        if retain is not None:
+            retain[idx] = fr
+        yield idx, fr
+    for k in have[i:]:
+        yield k, kept[k]
 
 
 def _decode_error(path, idx, exc) -> BtfscanError:
@@ -695,7 +905,7 @@ def _intra_frames(container, st, want: list[int], path):
                 decoded = st.codec_context.decode(pkt)
             except Exception as exc:
                 raise _decode_error(path, idx, exc) from None
-            for fr in decoded[:1]:
+            for fr in _counted(path, "full", decoded[:1]):
                 yield idx, fr
         idx += 1
 
@@ -703,7 +913,7 @@ def _intra_frames(container, st, want: list[int], path):
 def _sequential_frames(container, st, want: list[int], path):
     """(index, frame) of the wanted frames, decoding from the start of the stream."""
     wanted, last, idx = set(want), want[-1], 0
-    frames = container.decode(st)
+    frames = _counted(path, "full", container.decode(st))
     while idx <= last:
         try:
             fr = next(frames)
@@ -731,7 +941,7 @@ def _seek_frames(container, st, want: list[int], scan: FrameScan, path):
         """A decoder positioned at or before frame k, and the first (index, frame) it returns."""
         for kf in key_idx[: np.searchsorted(key_idx, k, side="right")][::-1][:3].tolist() + [0]:
             container.seek(int(pts[kf]) if kf else 0, stream=st, backward=True, any_frame=False)
-            dec = container.decode(st)
+            dec = _counted(path, "full", container.decode(st))
             for fr in dec:
                 i = index_of.get(-1 if fr.pts is None else int(fr.pts))
                 if i is not None:
@@ -770,16 +980,17 @@ def _seek_frames(container, st, want: list[int], scan: FrameScan, path):
 
 def decode_frames(
     path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None,
-    info: VideoInfo | None = None, scan: FrameScan | None = None,
+    info: VideoInfo | None = None, scan: FrameScan | None = None, kept: Mapping[int, object] | None = None,
 ) -> NDArray[np.uint8]:
     """Decode the given frame indices at full resolution: uint8 (n, H, W, 3) RGB, in the order given.
 
-    For intra-only codecs (M-JPEG) only the wanted packets are decoded.
+    For intra-only codecs (M-JPEG) only the wanted packets are decoded; ``kept`` frames (decoded
+    earlier, see :func:`iter_frames`) are not decoded again.
     """
     want = np.asarray(frames, dtype=np.int64)
     if want.size == 0:
         return np.zeros((0, 0, 0, 3), np.uint8)
-    got = dict(iter_frames(path, want, progress=progress, label=label, info=info, scan=scan))
+    got = dict(iter_frames(path, want, progress=progress, label=label, info=info, scan=scan, kept=kept))
     shape = got[int(want[0])].shape
     odd = next((int(k) for k in want if got[int(k)].shape != shape), None)
     if odd is not None:

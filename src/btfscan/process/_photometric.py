@@ -25,13 +25,22 @@ from btfscan.geometry import circular_difference
 # camera response
 
 
-def linearize(img: NDArray, response: str = "srgb") -> NDArray[np.float32]:
-    """8-bit video values to linear float32 by the rig's assumed tone curve.
+def linearize(img: NDArray, response: str = "srgb", *, scale: float = 1.0) -> NDArray[np.float32]:
+    """8-bit video values to linear float32 by the rig's assumed tone curve, times ``scale``
+    (one table look-up: the same float32 values as ``linearize(img) * scale``).
 
     >>> float(linearize(np.array([255], np.uint8))[0]), round(float(linearize(np.array([128], np.uint8))[0]), 4)
     (1.0, 0.2159)
+    >>> a = np.arange(256, dtype=np.uint8)
+    >>> bool(np.array_equal(linearize(a, scale=255.0), linearize(a) * 255.0))
+    True
     """
     lut = _lut(response)
+    if scale != 1.0:
+        key = f"{response}*{float(scale)!r}"
+        if key not in _LUTS:
+            _LUTS[key] = lut * np.float32(scale)
+        lut = _LUTS[key]
     a = np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
     if a.ndim in (2, 3) and a.size and (a.ndim == 2 or a.shape[-1] <= 4):
         return cv2.LUT(a, lut)  # multithreaded table look-up, float32 out

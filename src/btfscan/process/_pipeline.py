@@ -80,13 +80,22 @@ def _per_slice(fn, items: list, *, workers: int, desc: str, progress: bool, time
     time: split between the stages in proportion to their summed per-slice times when slices ran
     in parallel. Without them the whole wall time goes to ``stage``.
     """
+    import cv2
     from threadpoolctl import threadpool_limits
 
     t0 = time.perf_counter()
+    n = max(1, min(int(workers), len(items)))
     # one BLAS thread: the per-frame products are small, and idle BLAS threads spinning beside
-    # the decoder and the slice threads cost more than they give
-    with threadpool_limits(limits=1, user_api="blas"):
-        out = _run_slices(fn, items, max(1, min(int(workers), len(items))), desc, progress)
+    # the decoder and the slice threads cost more than they give; the same for OpenCV's own
+    # threads while slices run side by side (each call is small: a crop, a band, a frame)
+    cv_threads = cv2.getNumThreads()
+    try:
+        if n > 1:
+            cv2.setNumThreads(1)
+        with threadpool_limits(limits=1, user_api="blas"):
+            out = _run_slices(fn, items, n, desc, progress)
+    finally:
+        cv2.setNumThreads(cv_threads)
     wall = time.perf_counter() - t0
     per: dict[str, float] = {}
     for _, times in out:
@@ -223,11 +232,20 @@ def process_capture(
                                    cache=cache, settings=settings), inputs.entries, desc="slices: scan+select")
     with timer.stage("plane"):
         plane = plane_stage(inputs, selections, cam, cache, settings)
+    for s in selections:  # the frames kept for the plane fit; the bright and specular ones stay
+        grid = {int(f) for f, r in zip(s.frames.frames, s.frames.role) if r == "grid"}
+        for k in [k for k in s.kept if k in grid]:
+            del s.kept[k]
     registrar = FrameRegistrar(inputs.rig, inputs.chart, inputs.black, cam, plane.plane, settings, lights=lights)
     stage = partial(slice_stage, inputs=inputs, plane=plane, registrar=registrar, cam=cam, und=und, cache=cache,
                     settings=settings)
-    slices = per_slice(lambda s, p: (stage(s, p), None), selections, desc="slices: register+compensate",
-                       stage="register+compensate")
+
+    def register(s, p):
+        r = stage(s, p)
+        s.kept.clear()  # the slice's frames kept from the scan and the frame choice
+        return r, None
+
+    slices = per_slice(register, selections, desc="slices: register+compensate", stage="register+compensate")
     with timer.stage("colour"):
         colour = colour_stage(inputs, slices, settings)
     with timer.stage("flatten"):

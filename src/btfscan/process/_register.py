@@ -97,11 +97,30 @@ def _clockwise(pts: NDArray) -> NDArray:
     return np.roll(p, -start, axis=0)
 
 
+def _percentile_u8(img: NDArray[np.uint8], q: float) -> float:
+    """``np.percentile(img, q)`` (linear method, the same float) of an 8-bit image from its
+    histogram: ten times faster than sorting a full frame.
+
+    >>> a = np.random.default_rng(0).integers(0, 256, (37, 41), dtype=np.uint8)
+    >>> _percentile_u8(a, 99.5) == float(np.percentile(a, 99.5)), _percentile_u8(a, 10) == float(np.percentile(a, 10))
+    (True, True)
+    """
+    c = np.cumsum(cv2.calcHist([np.ascontiguousarray(img)], [0], None, [256], [0, 256]).ravel().astype(np.int64))
+    n = int(c[-1])
+    pos = (np.float64(q) / 100) * (n - 1)
+    i = int(np.floor(pos))
+    t = float(pos - i)
+    a = float(np.searchsorted(c, i, side="right"))  # the i-th and (i+1)-th smallest values
+    b = float(np.searchsorted(c, min(i + 1, n - 1), side="right"))
+    d = b - a
+    return b - d * (1 - t) if t >= 0.5 else a + d * t  # numpy's lerp, both branches
+
+
 def _coarse_quad(gray: NDArray[np.uint8]) -> NDArray[np.float64] | None:
     """The largest convex bright quadrilateral not touching the frame edge, over a few thresholds."""
     blur = cv2.GaussianBlur(gray, (5, 5), 0)
     otsu, _ = cv2.threshold(blur, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    hi = float(np.percentile(blur, 99.5))
+    hi = _percentile_u8(blur, 99.5)
     h, w = gray.shape
     best, best_area = None, 0.0
     min_area = 0.005 * h * w
@@ -188,17 +207,53 @@ def _hough_side(edges: NDArray, p: NDArray, q: NDArray, band: float) -> NDArray:
     return best
 
 
-def _percentiles_10_90(prof: NDArray) -> tuple[NDArray, NDArray]:
-    """``np.percentile(prof, (10, 90), axis=1, keepdims=True)`` (linear method) from one sort:
-    np.percentile's own overhead dominated the border refinement of small profiles."""
-    srt = np.sort(prof, axis=1)
-    out = []
-    for q in (0.1, 0.9):
-        pos = q * (prof.shape[1] - 1)
-        i = int(np.floor(pos))
-        j = min(i + 1, prof.shape[1] - 1)
-        out.append((srt[:, i] + (pos - i) * (srt[:, j] - srt[:, i]))[:, None])
-    return out[0], out[1]
+@numba.njit(cache=True, nogil=True)
+def _edge_crossings(img, base, n, s, off, ok):  # pragma: no cover - compiled
+    """Per profile i (the points base[i] + s[j]·n, sampled bilinearly in ``img``, border pixels
+    repeated: ``ndimage.map_coordinates(order=1, mode="nearest")``, float32 values): the offset
+    along n of its falling 50 % crossing (between its 10th and 90th percentiles) nearest the
+    profile's centre, by linear interpolation between the samples, and whether it has one and
+    a contrast over 10."""
+    h, w = img.shape
+    m = s.size
+    prof = np.empty(m, np.float32)
+    centre = m // 2
+    p10, p90 = 0.1 * (m - 1), 0.9 * (m - 1)
+    i10, i90 = int(np.floor(p10)), int(np.floor(p90))
+    j10, j90 = min(i10 + 1, m - 1), min(i90 + 1, m - 1)
+    f10, f90 = np.float32(p10 - i10), np.float32(p90 - i90)
+    for i in range(base.shape[0]):
+        for j in range(m):
+            x = base[i, 0] + s[j] * n[0]
+            y = base[i, 1] + s[j] * n[1]
+            x = min(max(x, 0.0), w - 1.0)
+            y = min(max(y, 0.0), h - 1.0)
+            fx, fy = np.floor(x), np.floor(y)
+            tx, ty = x - fx, y - fy
+            ix, iy = int(fx), int(fy)
+            ix1, iy1 = min(ix + 1, w - 1), min(iy + 1, h - 1)
+            v = 0.0
+            v += img[iy, ix] * (1.0 - ty) * (1.0 - tx)
+            v += img[iy, ix1] * (1.0 - ty) * tx
+            v += img[iy1, ix] * ty * (1.0 - tx)
+            v += img[iy1, ix1] * ty * tx
+            prof[j] = np.float32(v)
+        srt = np.sort(prof)
+        lo = srt[i10] + f10 * (srt[j10] - srt[i10])
+        hi = srt[i90] + f90 * (srt[j90] - srt[i90])
+        mid = (lo + hi) / np.float32(2)
+        best, k = 10**6, -1
+        for j in range(m - 1):
+            if prof[j] - mid > 0 and prof[j + 1] - mid <= 0 and abs(j - centre) < best:
+                best, k = abs(j - centre), j
+        ok[i] = (hi - lo) > 10.0 and k >= 0
+        off[i] = 0.0
+        if k >= 0:
+            a = prof[k] - mid
+            b = prof[k + 1] - mid
+            d = a - b
+            frac = a / (d if d != 0 else np.float32(1))
+            off[i] = s[k] + frac * np.float32(0.25)
 
 
 def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, inside: NDArray, *,
@@ -215,25 +270,12 @@ def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, insid
     t = np.linspace(0.12, 0.88, n_samples)
     base = p0[None, :] + t[:, None] * (q0 - p0)[None, :]
     s = np.arange(-half, half + 1e-9, 0.25)
-    pts = base[:, None, :] + s[None, :, None] * n[None, None, :]
-    prof = ndimage.map_coordinates(gray_f, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1,
-                                   mode="nearest").reshape(pts.shape[:2])
-    lo, hi = _percentiles_10_90(prof)
-    good = (hi - lo)[:, 0] > 10.0
-    mid = (lo + hi) / 2
-    # n points outwards (away from ``inside``): the outer edge falls from white to black along +n
-    sgn = prof - mid
-    cross = (sgn[:, :-1] > 0) & (sgn[:, 1:] <= 0)
-    centre = len(s) // 2
-    idx = np.where(cross, np.abs(np.arange(len(s) - 1) - centre)[None, :], 10**6)
-    k = np.argmin(idx, axis=1)
-    ok = good & (idx[np.arange(len(k)), k] < 10**6)
+    off = np.empty(len(base))
+    ok = np.empty(len(base), np.bool_)
+    _edge_crossings(np.ascontiguousarray(gray_f, np.float32), np.ascontiguousarray(base), n.astype(np.float64), s,
+                    off, ok)
     if ok.sum() < 10:
         return line
-    a = sgn[np.arange(len(k)), k]
-    b = sgn[np.arange(len(k)), k + 1]
-    frac = a / np.where(a - b == 0, 1, a - b)
-    off = s[k] + frac * 0.25
     edge_pts = base + off[:, None] * n[None, :]
     edge_pts, off = edge_pts[ok], off[ok]
     # robust TLS fit
@@ -251,6 +293,24 @@ def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, insid
     return np.array([nn[0], nn[1], -nn @ c])
 
 
+def _blurred_window(gray: NDArray[np.uint8], pts: NDArray, *, sigma: float) -> tuple[NDArray[np.float32], tuple]:
+    """``cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma)`` where bilinear samples at
+    ``pts`` (N, 2) read it: its window around them, and the window's (x0, y0) (the same values
+    as blurring the whole frame; the whole frame if a point is not finite)."""
+    h, w = gray.shape[:2]
+    if not np.all(np.isfinite(pts)):
+        return cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma), (0, 0)
+    m = int(np.ceil(4 * sigma)) + 3  # the kernel's radius, and the bilinear neighbour
+    x0 = int(min(max(np.floor(pts[:, 0].min()) - m, 0), w - 1))
+    y0 = int(min(max(np.floor(pts[:, 1].min()) - m, 0), h - 1))
+    x1 = int(min(max(np.ceil(pts[:, 0].max()) + m + 1, x0 + 1), w))
+    y1 = int(min(max(np.ceil(pts[:, 1].max()) + m + 1, y0 + 1), h))
+    # the window's pixels and, beyond them, the frame's: the blur sees what it sees in the frame
+    ex0, ey0, ex1, ey1 = max(x0 - m, 0), max(y0 - m, 0), min(x1 + m, w), min(y1 + m, h)
+    big = cv2.GaussianBlur(gray[ey0:ey1, ex0:ex1].astype(np.float32), (0, 0), sigma)
+    return np.ascontiguousarray(big[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0]), (x0, y0)
+
+
 def detect_border(
     gray: NDArray[np.uint8],
     layout: BoardLayout,
@@ -266,7 +326,9 @@ def detect_border(
     ``response`` (the camera's tone curve) linearises the intensity profiles, so the sub-pixel
     50 % crossings are unbiased for a blurred edge. ``hint``: the oriented corners (4, 2) expected
     to within a few pixels (a neighbouring frame's, moved by the arm's rotation): the coarse
-    search and the dot are skipped, and the corners keep the hint's order."""
+    search, the Hough transform and the dot are skipped (each side of the hint is refined by two
+    sub-pixel passes, the first standing for the Hough line: within 0.01 px of it on 720p frames),
+    and the corners keep the hint's order."""
     if hint is not None:
         quad = np.asarray(hint, np.float64)
     else:
@@ -277,19 +339,21 @@ def detect_border(
     side = np.min(np.hypot(*(np.roll(quad, -1, axis=0) - quad).T))
     if side < 20:
         raise BtfscanError(f"{label}: the white border could not be found (quadrilateral of {side:.0f} px)")
-    blur = cv2.GaussianBlur(gray, (3, 3), 0)
-    edges = cv2.Canny(blur, 40, 120)
+    edges = None if hint is not None else cv2.Canny(cv2.GaussianBlur(gray, (3, 3), 0), 40, 120)
     band = max(3.0, 0.015 * side)
     if response:
         from btfscan.process._photometric import linearize
 
-        g = linearize(gray, response) * 255.0
+        g = linearize(gray, response, scale=255.0)
     else:
         g = gray.astype(np.float32)
     lines = []
     for i in range(4):
         p, q = quad[i], quad[(i + 1) % 4]
-        ln = _hough_side(edges, p, q, band)
+        if edges is not None:
+            ln = _hough_side(edges, p, q, band)
+        else:  # the hint's side is within a few pixels: a first sub-pixel pass stands for the Hough line
+            ln = _subpixel_side(g, _line_through(p, q), p, q, quad.mean(axis=0), half=band + 2.0)
         ln = _subpixel_side(g, ln, p, q, quad.mean(axis=0), half=band + 2.0)
         lines.append(ln)
     lines = np.array(lines)
@@ -302,8 +366,7 @@ def detect_border(
         return BorderDetection(corners, lines, 0, float("nan"), None)
     # orientation by the dot: try the four cyclic assignments
     obj = layout.outer_corners()[:, :2]
-    scores = []
-    gf = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    samples = []
     for r in range(4):
         img = np.roll(corners, -r, axis=0)
         H = cv2.getPerspectiveTransform(obj.astype(np.float32), img.astype(np.float32))
@@ -317,9 +380,13 @@ def detect_border(
                     & (cheb < layout.outer_half + layout.black_mm - 0.4)]
         inner = np.array([[d[0] + 0.4 * rad * np.cos(a), d[1] + 0.4 * rad * np.sin(a)]
                           for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)] + [d.tolist()])
-        pts = cv2.perspectiveTransform(np.vstack([inner, ring])[None].astype(np.float64), H)[0]
-        v = ndimage.map_coordinates(gf, [pts[:, 1], pts[:, 0]], order=1, mode="nearest")
-        scores.append(np.nanmean(v[: len(inner)]) - np.nanmean(v[len(inner):]))
+        samples.append((len(inner), cv2.perspectiveTransform(np.vstack([inner, ring])[None].astype(np.float64),
+                                                             H)[0]))
+    gf, off = _blurred_window(gray, np.concatenate([p for _, p in samples]), sigma=1.0)
+    scores = []
+    for n_inner, pts in samples:
+        v = ndimage.map_coordinates(gf, [pts[:, 1] - off[1], pts[:, 0] - off[0]], order=1, mode="nearest")
+        scores.append(np.nanmean(v[:n_inner]) - np.nanmean(v[n_inner:]))
     scores = np.nan_to_num(np.array(scores), nan=-1e9)
     if _DEBUG:
         print("dot scores", scores)
@@ -427,8 +494,12 @@ def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, 
     # with the axes' cardinal splines (computed once per lattice), which also release the GIL
     A_r = _cardinal_splines(tuple(int(r) for r in rows), int(shape[0]))
     A_c = _cardinal_splines(tuple(int(c) for c in cols), int(shape[1]))
-    flat = node.reshape(node.shape[0], node.shape[1], -1)
-    out = np.einsum("ri,ijc,sj->rsc", A_r, flat, A_c, optimize=True).astype(np.float32)
+    nr, nc = node.shape[:2]
+    c = int(np.prod(node.shape[2:], dtype=np.int64))
+    h, w = int(shape[0]), int(shape[1])
+    # rows first: (H, nc·C); then the columns of every (row, channel) in one product
+    t = (A_r @ node.reshape(nr, nc * c)).reshape(h, nc, c).transpose(0, 2, 1).reshape(h * c, nc)
+    out = (t @ A_c.T).reshape(h, c, w).transpose(0, 2, 1).astype(np.float32)
     return out.reshape(tuple(shape) + node.shape[2:])
 
 

@@ -10,7 +10,7 @@ repeated with it (frames already measured are reused; cached). Its result is a
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,12 +22,15 @@ from btfscan.geometry import circular_difference
 from btfscan.process._cache import StageCache, stage_key
 from btfscan.process._calib import CameraModel, Undistorter
 from btfscan.process._frames import (
+    INTRA_CODECS,
     FrameScan,
     FrameSelection,
+    GridCandidates,
     RotationModel,
     VideoInfo,
     fit_rotation,
     iter_frames,
+    plane_frame_picks,
     range_warnings,
     scan_video,
     video_info,
@@ -97,12 +100,14 @@ def frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None
     return FrameGeometry(int(k), corners, rvec, tvec, phi)
 
 
-def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None, scan=None
-                    ) -> dict[int, FrameGeometry | str]:
+def _measure_frames(path, frames, cam, und, layout, label, progress, predict=None, scan=None, kept=None,
+                    retain=None) -> dict[int, FrameGeometry | str]:
     """:func:`frame_geometry` of each of ``frames`` of the video at ``path`` (``scan``: its
-    :class:`FrameScan`, whose colour, rotation and timestamps the decoder uses)."""
+    :class:`FrameScan`, whose colour, rotation and timestamps the decoder uses; ``kept``: frames
+    the scan kept, not decoded again; ``retain``: receives the frames decoded here)."""
     return {int(k): frame_geometry(img, int(k), cam, und, layout, label, predict)
-            for k, img in iter_frames(path, frames, progress=progress, label=label, scan=scan)}
+            for k, img in iter_frames(path, frames, progress=progress, label=label, scan=scan, kept=kept,
+                                      retain=retain)}
 
 
 def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: ProcessSettings, label: str):
@@ -115,7 +120,9 @@ def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: P
         g = geo.get(int(f))
         if isinstance(g, str):
             warnings.append(g + "; using a neighbouring frame")
-            reach = search_window(settings, scan.n_frames) if sel.role[i] == "grid" else 2
+            # grid frames: the search window; bright and specular: ±0.8° (2 frames at 900 a turn)
+            reach = (search_window(settings, scan.n_frames) if sel.role[i] == "grid"
+                     else max(1, int(round(2 * scan.n_frames / 900))))
             cands = sorted((k for k in range(int(f) - reach, int(f) + reach + 1)
                             if 0 <= k < scan.n_frames and k not in chosen
                             and not isinstance(geo.get(k), str)),
@@ -127,6 +134,9 @@ def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: P
             need.append(cands[0])
     return FrameSelection(frames, sel.role, sel.target_azimuth, warnings), need
 
+
+#: the most bytes of decoded frames (YCbCr 4:2:0) a slice's scan keeps for the frame choice
+KEEP_BYTES = 512 * 2**20
 
 # a slice whose sample region is clipped in this share of its pixels in the median frame is overexposed
 CLIPPED_WARN = 0.02
@@ -159,9 +169,23 @@ def capture_warnings(scan: FrameScan, geo: dict, label: str) -> list[str]:
     return out
 
 
-def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings, progress, label):
+def _nominal(rig, entry, n_frames: int) -> RotationModel:
+    """The rotation the frame choice starts from: one turn over the video, from the rig's start azimuth."""
     sign = 1.0 if entry.camera_rotation == "ccw" else -1.0
-    rot = RotationModel(rig.gantry.start_camera_azimuth_deg, sign * 360.0 / scan.n_frames)
+    return RotationModel(rig.gantry.start_camera_azimuth_deg, sign * 360.0 / n_frames)
+
+
+def _dropping_rate(info: VideoInfo) -> float:
+    """The mean frame rate of a video whose frames were dropped (its mean rate more than 1 % below
+    its nominal one), whose frames the choice places by time; 0 for a constant rate."""
+    if info.nominal_fps > 0 and info.fps > 0 and info.fps < 0.99 * info.nominal_fps:
+        return float(info.fps) * (info.n_frames - 1) / max(info.n_frames, 1)
+    return 0.0
+
+
+def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings, progress, label, kept=None,
+                  retain=None):
+    rot = _nominal(rig, entry, scan.n_frames)
     geo: dict[int, Any] = {}
     sel = None
     rounds = max(1, settings.rotation_rounds)
@@ -172,13 +196,13 @@ def _select_slice(rig, entry, path, scan: FrameScan, cam, und, layout, settings,
                                 dark=settings.dark, saturated=settings.saturated, label=label)
         new = [int(f) for f in sel.frames if int(f) not in geo]
         predict = (lambda k, _rot=rot: float(_rot.azimuth(scan.position(k))))
-        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict, scan))
+        geo.update(_measure_frames(path, new, cam, und, layout, label, progress, predict, scan, kept, retain))
         for _ in range(4):
             sel, need = _replace_failed(sel, geo, scan, settings, label)
             if not need:
                 break
             geo.update(_measure_frames(path, [k for k in need if k not in geo], cam, und, layout, label, progress,
-                                       predict, scan))
+                                       predict, scan, kept, retain))
         good = [g for g in geo.values() if not isinstance(g, str)]
         if len(good) < 3:
             raise BtfscanError(f"{label}: the border was found in only {len(good)} frames")
@@ -216,6 +240,10 @@ class SliceSelection:
     rotation: RotationModel
     poses: dict[str, np.ndarray]  # corners (n, 4, 2) undistorted px, rvec (n, 3), tvec (n, 3) per chosen frame
     key: str  # the selection's cache key (the later stages' keys build on it)
+    # decoded frames (PyAV, by index) of an inter-frame video kept for the later stages, so that
+    # they are not decoded again: the plane fit's (plane_frame_picks; dropped once the plane is
+    # fitted) and the bright and specular frames (dropped once the slice is registered)
+    kept: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraModel, und: Undistorter,
@@ -232,9 +260,20 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
     skey = stage_key("scan", files={"video": path}, reduce=settings.scan_reduce,
                      colour=[cam_rig.range, cam_rig.matrix])
     hit = cache.load(skey)
+    cands = None
     if hit is None:
         info = video_info(path, colour_range=cam_rig.range, colour_matrix=cam_rig.matrix)
-        scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name, info=info)
+        if info.codec not in INTRA_CODECS and info.n_frames > 2:
+            # the scan decodes every frame at full size: it keeps the grid frames' candidates
+            n = info.n_frames
+            cands = GridCandidates.for_selection(
+                _nominal(rig, entry, n), n_frames=n, step_deg=settings.step_deg, window=search_window(settings, n),
+                n_bright=settings.n_bright, specular_offset_deg=settings.specular_offset_deg, dark=settings.dark,
+                saturated=settings.saturated, rate=_dropping_rate(info))
+            if cands.capacity * info.width * info.height * 1.5 > KEEP_BYTES:  # 4K: decode them again instead
+                cands = None
+        scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name, info=info,
+                          candidates=cands)
         cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale,
                                             "luma_range": list(scan.luma_range)})
     else:
@@ -248,8 +287,21 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
     selkey = stage_key("select", settings=settings.subset(SELECT_KEYS), scan=skey, camera=cam.to_dict(),
                        layout=layout.to_dict(), rig=[rig.gantry.start_camera_azimuth_deg, entry.camera_rotation])
     hit = cache.load(selkey)
+    kept: dict = {}
     if hit is None:
-        sel, rot, geo = _select_slice(rig, entry, path, scan, cam, und, layout, settings, progress, label)
+        inter = scan.info.codec not in INTRA_CODECS
+        retain: dict | None = {} if inter else None
+        sel, rot, geo = _select_slice(rig, entry, path, scan, cam, und, layout, settings, progress, label,
+                                      kept=None if cands is None else cands.frames, retain=retain)
+        if inter:
+            # decoded here already and kept: the plane fit's frames, and the bright and specular
+            # ones (whose groups of pictures the register stage then need not decode)
+            pool = {**(cands.frames if cands is not None else {}), **retain}
+            picks = [i for i, r in enumerate(sel.role) if r != "grid"]
+            if settings.fit_plane:
+                picks += plane_frame_picks(sel.role, settings.plane_frames_per_slice)
+            kept = {int(sel.frames[i]): pool[int(sel.frames[i])] for i in picks if int(sel.frames[i]) in pool}
+        cands = retain = None
         gs = [geo[int(f)] for f in sel.frames]
         if any(isinstance(g, str) for g in gs):  # measured in round 1 only: measure now
             raise BtfscanError(next(g for g in gs if isinstance(g, str)))
@@ -261,5 +313,5 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
         sel = FrameSelection.from_dict(m["selection"])
         rot = RotationModel(**m["rotation"])
     result = SliceSelection(entry=entry, path=path, index=rig.canonical_index(entry), scan=scan, frames=sel,
-                            rotation=rot, poses=poses, key=selkey)
+                            rotation=rot, poses=poses, key=selkey, kept=kept)
     return result, {"scan": t_scan, "select": time.perf_counter() - t0}

@@ -198,7 +198,8 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
     n_px, pitch = registrar.n_px, registrar.pitch
     rkey = stage_key("slice", settings=settings.subset(SLICE_KEYS), files={"black": capture.black_brdf,
                      "chart": capture.chart}, select=s.key, plane=plane.info["plane"], board=layout.to_dict(),
-                     crop=[n_px, pitch], gantry=asdict(rig.gantry), response=rig.camera.response,
+                     crop=[n_px, pitch], gantry=asdict(rig.gantry), chart_placement=asdict(rig.chart),
+                     response=rig.camera.response,
                      lights=None if registrar.lights is None else registrar.lights.to_dict())
     hit = cache.load(rkey)
     if hit is not None:
@@ -219,7 +220,10 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
     index: dict[int, list[int]] = {}  # a frame may be chosen twice (e.g. bright and specular)
     for i, f in enumerate(sel.frames):
         index.setdefault(int(f), []).append(i)
-    predict = (lambda k, _rot=rot: float(_rot.azimuth(s.scan.position(k))))
+    wanted = sorted(set(index) | set(members))
+    # the fitted rotation's azimuth of every frame read (the scan's positions looked up once)
+    az = dict(zip(wanted, rot.azimuth(s.scan.position(np.asarray(wanted, np.int64))).tolist()))
+    predict = (lambda k, _rot=rot: az[k] if k in az else float(_rot.azimuth(s.scan.position(k))))
     tol = max(5.0, 3 * abs(rot.deg_per_frame))
     # the extra frames' poses are a stage of their own: a compensation setting does not re-detect them
     wkey = stage_key("window", settings=settings.subset(WINDOW_KEYS), select=s.key)
@@ -229,8 +233,8 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
         wa = whit[0]
         window_pose = {int(f): None for f in wa["failed"]}
         window_pose.update({int(f): (r, t) for f, r, t in zip(wa["frames"], wa["rvec"], wa["tvec"])})
-    for k, img in iter_frames(s.path, sorted(set(index) | set(members)), progress=progress, label=entry.name,
-                              scan=s.scan):
+    for k, img in iter_frames(s.path, wanted, progress=progress, label=entry.name,
+                              scan=s.scan, kept=getattr(s, "kept", None)):
         frame_label = f"slice {entry.name} frame {k}"
         if k in index:  # a chosen frame: its failures were handled by the selection
             i = index[k][0]

@@ -28,7 +28,7 @@ from btfscan._errors import BtfscanError
 from btfscan.geometry import SliceKind, SliceSpec
 from btfscan.process._cache import StageCache, stage_key
 from btfscan.process._calib import CameraModel, calibrate_camera
-from btfscan.process._frames import VideoInfo, decode_frames, video_info
+from btfscan.process._frames import VideoInfo, decode_frames, plane_frame_picks, video_info
 from btfscan.process._photometric import (
     block_log_means,
     delta_e2000,
@@ -74,7 +74,7 @@ def _check_videos(capture, infos: list[VideoInfo]) -> None:
         if (info.width, info.height) != (W, H):
             raise BtfscanError(f"{path}: slice {entry.name}: video is {info.width}×{info.height}, "
                                f"rig.toml camera.resolution says {W}×{H}")
-        if abs(info.fps - rig.camera.fps) > 0.01 * rig.camera.fps:
+        if not info.runs_at(rig.camera.fps):
             raise BtfscanError(f"{path}: slice {entry.name}: video runs at {info.fps:g} fps, "
                                f"rig.toml camera.fps says {rig.camera.fps:g}")
         if rig.camera.codec and info.codec != rig.camera.codec:
@@ -190,9 +190,9 @@ def plane_stage(inputs: CaptureInputs, selections: list, cam: CameraModel, cache
     else:
         frames, poses = [], []
         for s in selections:
-            grid = [i for i, r in enumerate(s.frames.role) if r == "grid"]
-            pick = [grid[j] for j in np.linspace(0, len(grid) - 1, settings.plane_frames_per_slice).astype(int)]
-            imgs = decode_frames(s.path, s.frames.frames[pick], progress=False, scan=s.scan)
+            pick = plane_frame_picks(s.frames.role, settings.plane_frames_per_slice)
+            imgs = decode_frames(s.path, s.frames.frames[pick], progress=False, scan=s.scan,
+                                 kept=getattr(s, "kept", None))
             for i, img in zip(pick, imgs):
                 g = linearize(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), rig.camera.response)
                 c = s.poses["corners"][i]
@@ -229,6 +229,14 @@ class ColourFit:
     warnings: list[str]
 
 
+#: Mean ΔE2000 between the chart's values and its readings after the best 3×3 colour matrix:
+#: above the first the chart is not what the camera saw (covered or out of the picture: ≈ 25 on the
+#: virtual gantry), an error; above the second a warning (a well exposed chart reads 0.5-1.5 there,
+#: a real camera's a few units; overexposed by 2 EV, with its light patches near clipping, ≈ 11).
+CHART_MISMATCH_DE2000 = 20.0
+CHART_POOR_DE2000 = 5.0
+
+
 def colour_stage(inputs: CaptureInputs, slices: list, settings: ProcessSettings) -> ColourFit:
     """3×3 colour matrix from the chart readings of the grid frames of all ``slices``
     (:class:`~btfscan.process._slice.RegisteredSlice`), and ΔE2000 before and after it."""
@@ -246,10 +254,26 @@ def colour_stage(inputs: CaptureInputs, slices: list, settings: ProcessSettings)
         warnings.append(f"{capture.chart}: patches {missing} saturated or unreadable in every grid frame; "
                         f"colour matrix fitted on the other {int(okc.sum())}")
     if okc.sum() < 6:
-        raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} patches "
-                           "unsaturated in the frames); expected it on the black ring at chart.center_mm")
+        raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} of "
+                           f"{len(okc)} patches unsaturated in the grid frames): the chart is clipped (lower the "
+                           "exposure) or not visible; expected it on the black ring at rig.toml chart.center_mm")
+    best = fit_colour_matrix(mean_meas[okc], ref[okc])
+    fit_de = float(np.mean(delta_e2000(mean_meas[okc] @ best.T, ref[okc])))
+    if not fit_de <= CHART_MISMATCH_DE2000:  # no 3×3 matrix maps the readings onto the chart: not the chart
+        what = (f"{capture.chart}: the colour chart's readings do not match its values (mean ΔE2000 {fit_de:.1f} "
+                f"after the best 3×3 colour matrix; a visible chart reads below {CHART_POOR_DE2000:g}): the "
+                "chart is covered, out of the picture or not at rig.toml chart.center_mm, or chart.file holds "
+                "another chart's values")
+        if settings.colour:
+            raise BtfscanError(what)
+        warnings.append(what)
+    elif fit_de > CHART_POOR_DE2000:
+        warnings.append(f"{capture.chart}: the colour chart fits poorly (mean ΔE2000 {fit_de:.1f} after the best "
+                        f"3×3 colour matrix; a well exposed chart reads below {CHART_POOR_DE2000:g}): its patches "
+                        "are partly clipped, shadowed or covered; the colours are off by about as much (lower "
+                        "the exposure, uncover the chart)")
     if settings.colour:
-        M = fit_colour_matrix(mean_meas[okc], ref[okc])
+        M = best
     de_before = delta_e2000(mean_meas[okc], ref[okc])
     de_after = delta_e2000(mean_meas[okc] @ M.T, ref[okc])
     return ColourFit(M, mean_meas, ref, de_before, de_after, warnings)

@@ -18,6 +18,13 @@ what shadowing-masking, Fresnel and foreshortening give it. A lobe peak between 
 half-vectors is not bracketed by any sample and may not be invented; where no sample lies near
 the target's half-vector (N(t) empty) the lobe is unconstrained and the output falls back to the
 linear method (paper §III) plus the fitted diffuse.
+
+Where every sample of N(t) agrees with the fit (to ``agreement``), the lobe may exceed B_t by at
+most 1/κ (κ = ``CONFIRM_FRACTION``): U_t = max( d_t + max_s [x_s − d_s]₊ · g_t / (κ g_s) , (L·x)_t ).
+Agreement alone does not show that a sample sees the lobe at the target: samples on a sharp lobe's
+tail agree with the fit while their facet density q_s = [x_s − d_s]₊ / g_s is orders of magnitude
+below the fit's D at the target's half-vector; a confirmation counts only as far as the confirming
+samples' q_s reach κ of the facet density the output implies.
 """
 
 from __future__ import annotations
@@ -35,6 +42,9 @@ from btfscan.reconstruct._reflectance import _frame, direction_geometry
 DEFAULT_CONE_DEG = 15.0
 #: Relative disagreement (|samples − model| / max of the two, over RGB) under which a sample confirms the fit.
 DEFAULT_AGREEMENT = 0.1
+#: κ: a fit that every half-vector neighbour confirms may exceed the lobe bound B_t by at most 1/κ
+#: (the confirming samples' facet densities must reach κ of the fit's at the target).
+CONFIRM_FRACTION = 0.25
 #: Foreshortening floor: v·n below it counts as this (the lobe's 1/(v·n) would otherwise diverge).
 _VN_FLOOR = 0.05
 
@@ -110,7 +120,7 @@ def _factors(p, fr, c, lx, ly, lz, vx, vy, vz, lv, f5):
 @nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _bound_all(params, X, agree, gs, gt, tsel, nb_ptr, nb_idx, l_ptr, l_idx, l_dat, out, clamp):
     """Per texel n: U (len(tsel), 3) at the targets ``tsel``; ``clamp``: out[tsel] = min(out, U), else out[tsel] = U
-    (+inf where the fit is trusted).
+    (the lobe part scaled by 1/κ where every neighbour confirms the fit).
 
     X (S, N, 3) samples, agree (S, N) whether each sample confirms the fit, gs (S, 11) / gt (T, 11)
     direction geometry, nb_* the half-vector neighbours of each selected target (CSR over tsel),
@@ -151,19 +161,17 @@ def _bound_all(params, X, agree, gs, gt, tsel, nb_ptr, nb_idx, l_ptr, l_idx, l_d
                     r = ln / (z * z)
                     if o0 <= p[7] * ln + p[13] * r and o1 <= p[8] * ln + p[14] * r and o2 <= p[9] * ln + p[15] * r:
                         continue
+            # a fit confirmed by every neighbour may exceed the lobe bound by at most 1/κ: the
+            # confirming samples must see at least κ of the lobe's facet density at the target
             trusted = nb_ptr[j + 1] > nb_ptr[j]
             for k in range(nb_ptr[j], nb_ptr[j + 1]):
                 if not ok[nb_idx[k]]:
                     trusted = False
                     break
-            if trusted:
-                if not clamp:
-                    out[t, n, 0] = np.inf
-                    out[t, n, 1] = np.inf
-                    out[t, n, 2] = np.inf
-                continue
             d0, d1, d2, g = _factors(p, fr, c, gt[t, 0], gt[t, 1], gt[t, 2], gt[t, 3], gt[t, 4], gt[t, 5],
                                      gt[t, 9], gt[t, 10])
+            if trusted:
+                g = g / CONFIRM_FRACTION
             m0 = 0.0
             m1 = 0.0
             m2 = 0.0
@@ -200,7 +208,12 @@ def _bound_all(params, X, agree, gs, gt, tsel, nb_ptr, nb_idx, l_ptr, l_idx, l_d
 
 
 class ExtrapolationBound:
-    """The bound U of the module docstring for one geometry and one linear map ``matrix`` (T, S)."""
+    """The bound U of the module docstring for one geometry and one linear map ``matrix`` (T, S).
+
+    The ``model`` method applies it in its one pass over the targets (``_model._apply_fused``, from
+    ``bsel``, the neighbours and the map's rows ``m_*``); :meth:`clamp` and :meth:`values` are the
+    same bound as a separate step on finished outputs.
+    """
 
     def __init__(self, slice_directions: ArrayLike, target_directions: ArrayLike, matrix, *,
                  cone_deg: float = DEFAULT_CONE_DEG, agreement: float = DEFAULT_AGREEMENT,
@@ -216,7 +229,14 @@ class ExtrapolationBound:
         self.gt = direction_geometry(td)
         ptr, idx = half_vector_neighbours(sd, td[self.tsel], cone_deg=self.cone_deg)
         self.nb_ptr, self.nb_idx = ptr, idx
-        m = matrix.tocsr()[self.tsel]
+        full = matrix.tocsr()
+        #: the linear map's rows (CSR, all targets) and, per target, its row j of the bound (−1: none)
+        self.m_ptr = full.indptr.astype(np.int64)
+        self.m_idx = full.indices.astype(np.int64)
+        self.m_dat = full.data.astype(np.float64)
+        self.bsel = np.full(len(td), -1, dtype=np.int64)
+        self.bsel[self.tsel] = np.arange(len(self.tsel))
+        m = full[self.tsel]
         self.l_ptr = m.indptr.astype(np.int64)
         self.l_idx = m.indices.astype(np.int64)
         self.l_dat = m.data.astype(np.float64)
@@ -236,7 +256,7 @@ class ExtrapolationBound:
         self._run(params, x, model_s, out, True)
 
     def values(self, params: NDArray, x: NDArray[np.float32], model_s: NDArray) -> NDArray[np.float32]:
-        """U (T, h, w, 3): the bound at the untrusted extrapolated targets, +inf at the others."""
+        """U (T, h, w, 3): the bound at the unmeasured (``where``) targets, +inf at the others."""
         out = np.full((len(self.mask),) + x.shape[1:], np.inf, dtype=np.float32)
         self._run(params, x, model_s, out, False)
         return out

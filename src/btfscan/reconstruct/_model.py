@@ -19,6 +19,7 @@ False
 from __future__ import annotations
 
 import hashlib
+import math
 from typing import Any
 
 import numba as nb
@@ -26,9 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
-from btfscan.reconstruct._bound import DEFAULT_CONE_DEG, ExtrapolationBound
+from btfscan.reconstruct._bound import _VN_FLOOR, CONFIRM_FRACTION, DEFAULT_CONE_DEG, ExtrapolationBound
 from btfscan.reconstruct._fit import fit_model
-from btfscan.reconstruct._reflectance import evaluate_model, parameter_maps
+from btfscan.reconstruct._numba_cache import flush_if_changed
+from btfscan.reconstruct._reflectance import _texel_constants, direction_geometry, evaluate_model, parameter_maps
 from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, prepare, register_method
 
 #: 8-bit clipping level (a consumer camera, paper §IV-A) for ``saturation="auto"``.
@@ -65,6 +67,245 @@ def csr_scale_add(matrix, X: NDArray[np.float32], out: NDArray[np.float32], scal
     k = np.ones(n, dtype=np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32).reshape(n)
     _csr_scale_add(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64),
                    np.ascontiguousarray(X, dtype=np.float32), k, out)
+
+
+# --------------------------------------------------------------------------- fused apply
+# One pass per block of texels over every target: the model's value, the residual's linear map and
+# the extrapolation bound (docs/model.md, "Bounded extrapolation"), each output written once. The
+# inner loops run over the block's texels, branch-free, so they vectorise.
+
+#: 1/κ: how far a fit all half-vector neighbours confirm may exceed the lobe bound (docs/model.md).
+_INV_CONFIRM = 1.0 / CONFIRM_FRACTION
+#: Texels per block of :func:`_apply_fused` (its scratch, ≈ 6·S·K floats, stays in the L2 cache).
+_LANES = 32
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
+    """At one direction pair, for the _LANES texels of a block (their constants C (25·K), row r at r·K):
+    W (7·K) = model RGB, diffuse + retro RGB, and the lobe's G·F/(F0·max(v·n, floor)), row by row.
+
+    One array in, one out, constant offsets: the loop vectorises (rows of 2-d arrays would need
+    more run-time alias checks than the vectoriser makes)."""
+    lv1 = lv - 1.0
+    for i in range(_LANES):
+        nx = C[0 * _LANES + i]
+        ny = C[1 * _LANES + i]
+        nz = C[2 * _LANES + i]
+        ux = C[3 * _LANES + i]
+        uy = C[4 * _LANES + i]
+        uz = C[5 * _LANES + i]
+        wx = C[6 * _LANES + i]
+        wy = C[7 * _LANES + i]
+        wz = C[8 * _LANES + i]
+        ax2 = C[9 * _LANES + i]
+        ay2 = C[10 * _LANES + i]
+        ln = lx * nx + ly * ny + lz * nz
+        vn = vx * nx + vy * ny + vz * nz
+        hn = hx * nx + hy * ny + hz * nz
+        lnc = max(ln, 0.0)
+        z = 1.0 - lv1 * C[13 * _LANES + i]
+        b2 = lnc / (z * z)
+        hu = hx * ux + hy * uy + hz * uz
+        hw = hx * wx + hy * wy + hz * wz
+        q = hu * hu / ax2 + hw * hw / ay2 + hn * hn
+        lu = lx * ux + ly * uy + lz * uz
+        lw = lx * wx + ly * wy + lz * wz
+        vu = vx * ux + vy * uy + vz * uz
+        vw = vx * wx + vy * wy + vz * wz
+        a2l = (lu * lu * ax2 + lw * lw * ay2) / max(ln * ln, 1e-300)
+        a2v = (vu * vu * ax2 + vw * vw * ay2) / max(vn * vn, 1e-300)
+        gfr = 2.0 / (math.sqrt(1.0 + a2l) + math.sqrt(1.0 + a2v)) * (1.0 + C[12 * _LANES + i] * f5)
+        front = (ln > 0.0) & (vn > 1e-4)  # not `and`: no branches, the loop vectorises
+        lobe = C[11 * _LANES + i] / (q * q) * gfr / (4.0 * vn)
+        b1 = lobe if (front & (hn > 0.0)) else 0.0
+        W[6 * _LANES + i] = gfr / max(vn, _VN_FLOOR) if front else 0.0
+        d0 = C[16 * _LANES + i] * lnc + C[22 * _LANES + i] * b2
+        d1 = C[17 * _LANES + i] * lnc + C[23 * _LANES + i] * b2
+        d2 = C[18 * _LANES + i] * lnc + C[24 * _LANES + i] * b2
+        W[3 * _LANES + i] = d0
+        W[4 * _LANES + i] = d1
+        W[5 * _LANES + i] = d2
+        W[0 * _LANES + i] = max(d0 + C[19 * _LANES + i] * b1, 0.0)
+        W[1 * _LANES + i] = max(d1 + C[20 * _LANES + i] * b1, 0.0)
+        W[2 * _LANES + i] = max(d2 + C[21 * _LANES + i] * b1, 0.0)
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _row_sum(o, src, ptr, idx, dat, t):
+    """o (3·K) = Σ over the CSR row t of dat · src[idx] (src (S, 3·K)), float32."""
+    for i in range(3 * _LANES):
+        o[i] = 0.0
+    for e in range(ptr[t], ptr[t + 1]):
+        s = idx[e]
+        w = np.float32(dat[e])
+        for i in range(3 * _LANES):
+            o[i] += w * src[s, i]
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _neighbour_max(mx, nbad, qb, bad, ptr, idx, j):
+    """mx (3·K) = max over the CSR row j of qb[idx] (qb (S, 3·K)), nbad (K) = Σ bad[idx]."""
+    for i in range(3 * _LANES):
+        mx[i] = 0.0
+    for i in range(_LANES):
+        nbad[i] = 0.0
+    for e in range(ptr[j], ptr[j + 1]):
+        s = idx[e]
+        for i in range(_LANES):
+            nbad[i] += bad[s, i]
+        for i in range(3 * _LANES):
+            v = qb[s, i]
+            m = mx[i]
+            mx[i] = np.float32(0.5) * (v + m + abs(v - m))  # max(v, m) that vectorises (not a compare)
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _with_residual(o, W, kap):
+    """o (3·K) = max(κ·model + o, 0): the model (rows 0–2 of W) plus its residual's map."""
+    for c in range(3):
+        for i in range(_LANES):
+            o[c * _LANES + i] = max(np.float32(kap[i] * W[c * _LANES + i]) + o[c * _LANES + i], np.float32(0.0))
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _model_only(o, W):
+    for i in range(3 * _LANES):
+        o[i] = np.float32(W[i])
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _lobe_bound(mx, W, nbad, some, o, values):
+    """mx (3·K) := B = diffuse + retro + max_s q_s · g (the lobe bound; g ÷ CONFIRM_FRACTION where
+    every neighbour confirms the fit); returns how many values of o exceed it (all of them if ``values``)."""
+    over = 0
+    for c in range(3):
+        for i in range(_LANES):
+            # a fit every neighbour confirms may exceed the lobe bound by at most 1/κ (_bound's docstring)
+            confirmed = (nbad[i] == 0.0) & (some > 0.0)
+            gi = W[6 * _LANES + i] * (_INV_CONFIRM if confirmed else 1.0)
+            b = np.float32(W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi)
+            mx[c * _LANES + i] = b
+            over += 1 if (values | (o[c * _LANES + i] > b)) else 0
+    return over
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _held(o, mx, a, nbad, some, values):
+    """o (3·K) := min(o, max(B, linear value)) (``values``: that bound)."""
+    for c in range(3):
+        for i in range(_LANES):
+            u = max(mx[c * _LANES + i], a[c * _LANES + i])
+            ov = o[c * _LANES + i]
+            if values:
+                o[c * _LANES + i] = u
+            else:
+                o[c * _LANES + i] = ov if ov <= u else u
+
+
+@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
+def _apply_fused(Fs, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_res, r2, bsel,
+                 nb_ptr, nb_idx, agreement, values, out):
+    """out (T, N, 3) float32 of the ``model`` method for samples X (S, N, 3) (finite) and texel constants
+    Fs (25, N) of :func:`_texel_constants`.
+
+    out = κ·model + R·(x − κ·model at the samples), ≥ 0, when ``use_res`` (else the model), κ the fit's
+    R² when ``r2`` (else 1), R the residual's linear map (CSR r_*); then, at the targets with
+    bsel[t] = j ≥ 0, out = min(out, U), U the bound of :mod:`btfscan.reconstruct._bound` (its lobe part
+    ÷ CONFIRM_FRACTION where the half-vector neighbours, nb_* CSR over j, all confirm the fit) with the linear value of the map b_*
+    (computed only where some texel of the block exceeds the lobe bound). ``values``: out = U there,
+    +inf at every other target. Parallel over blocks of _LANES texels; the per-target work runs
+    over the block's texels (rows of 3·K floats: channel-major, then texel), so it vectorises.
+    """
+    S = X.shape[0]
+    N = X.shape[1]
+    T = gt.shape[0]
+    K = _LANES
+    n_blocks = (N + K - 1) // K
+    for blk in nb.prange(n_blocks):
+        n0 = blk * K
+        k = min(K, N - n0)
+        xb = np.zeros((S, 3 * K), dtype=np.float32)
+        rb = np.zeros((S, 3 * K), dtype=np.float32)
+        qb = np.zeros((S, 3 * K), dtype=np.float32)
+        bad = np.zeros((S, K), dtype=np.float32)
+        C = np.empty(25 * K)
+        W = np.zeros(7 * K)
+        for r in range(25):
+            for i in range(K):
+                C[r * K + i] = Fs[r, n0 + min(i, k - 1)]  # the tail repeats the block's last texel
+        for s in range(S):
+            for i in range(k):
+                for c in range(3):
+                    xb[s, c * K + i] = X[s, n0 + i, c]
+        # ---- the model at the samples: residual, R², and what the bound needs of each sample
+        kap = np.ones(K)
+        mean = np.zeros(3 * K)
+        ss_res = np.zeros(K)
+        ss_tot = np.zeros(K)
+        for s in range(S):
+            g = gs[s]
+            _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W)
+            for i in range(K):
+                sa = 0.0
+                sm = 0.0
+                gi = W[6 * K + i]
+                for c in range(3):
+                    xv = np.float64(xb[s, c * K + i])
+                    mv = np.float64(np.float32(W[c * K + i]))
+                    rb[s, c * K + i] = mv
+                    ss_res[i] += (xv - mv) * (xv - mv)
+                    mean[c * K + i] += xv
+                    sa += abs(xv - mv)
+                    sm += max(xv, mv)
+                    qb[s, c * K + i] = max(xv - W[(3 + c) * K + i], 0.0) / gi if gi > 1e-6 else 0.0
+                bad[s, i] = 0.0 if sa <= agreement * sm + 1e-3 else 1.0
+        if use_res and r2:
+            for s in range(S):
+                for c in range(3):
+                    for i in range(K):
+                        e = np.float64(xb[s, c * K + i]) - mean[c * K + i] / S
+                        ss_tot[i] += e * e
+            for i in range(K):
+                st = ss_tot[i]
+                sr = ss_res[i]
+                v = 1.0 - sr / max(st, 1e-20) if st > 1e-20 else (1.0 if sr <= 1e-20 else 0.0)
+                kap[i] = np.float32(min(max(v, 0.0), 1.0))
+        if use_res:
+            for s in range(S):
+                for c in range(3):
+                    for i in range(K):
+                        rb[s, c * K + i] = xb[s, c * K + i] - np.float32(kap[i]) * rb[s, c * K + i]
+        # ---- every target
+        o = np.zeros(3 * K, dtype=np.float32)
+        a = np.zeros(3 * K, dtype=np.float32)
+        mx = np.zeros(3 * K, dtype=np.float32)
+        nbad = np.zeros(K, dtype=np.float32)
+        for t in range(T):
+            j = bsel[t]
+            if values and j < 0:
+                for i in range(k):
+                    for c in range(3):
+                        out[t, n0 + i, c] = np.inf
+                continue
+            g = gt[t]
+            _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W)
+            if use_res:
+                _row_sum(o, rb, r_ptr, r_idx, r_dat, t)
+                _with_residual(o, W, kap)
+            else:
+                _model_only(o, W)
+            if j >= 0:
+                _neighbour_max(mx, nbad, qb, bad, nb_ptr, nb_idx, j)
+                some = np.float32(1.0) if nb_ptr[j + 1] > nb_ptr[j] else np.float32(0.0)
+                if _lobe_bound(mx, W, nbad, some, o, values):
+                    _row_sum(a, xb, b_ptr, b_idx, b_dat, t)
+                else:
+                    a[:] = 0.0
+                _held(o, mx, a, nbad, some, values)
+            for i in range(k):
+                for c in range(3):
+                    out[t, n0 + i, c] = o[c * K + i]
 
 
 def explained_variance(samples: NDArray, model: NDArray) -> NDArray[np.float32]:
@@ -111,6 +352,7 @@ class ModelPrepared(Prepared):
         self.max_iter = int(max_iter)
         self.n_starts = int(n_starts)
         self._cache: tuple[bytes, NDArray, NDArray] | None = None
+        self._geo: tuple | None = None  # direction geometry and the residual's CSR arrays, made once
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -156,10 +398,43 @@ class ModelPrepared(Prepared):
 
     # -- Prepared API -----------------------------------------------------------------------
 
+    def _fused(self, x: NDArray[np.float32], params: NDArray, *, values: bool = False) -> NDArray[np.float32]:
+        """The outputs (``values``: the bound U) of a block x (S, h, w, 3) in one pass (:func:`_apply_fused`)."""
+        s = x.shape[0]
+        xs = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0).reshape(s, -1, 3)
+        n = xs.shape[1]
+        F = np.empty((n, 25))
+        _texel_constants(np.ascontiguousarray(params, dtype=np.float64), F)
+        out = np.empty((self.n_targets, n, 3), dtype=np.float32)
+        if self._geo is None:
+            m = self.residual.matrix.tocsr() if isinstance(self.residual, LinearPrepared) else None
+            self._geo = (direction_geometry(self.slice_directions), direction_geometry(self.target_directions),
+                         None if m is None else (m.indptr.astype(np.int64), m.indices.astype(np.int64),
+                                                 m.data.astype(np.float64)))
+        gs, gt, r = self._geo
+        none_i = np.zeros(1, dtype=np.int64)
+        none_f = np.zeros(0)
+        use_res = r is not None and not values
+        if not use_res:
+            r = (np.zeros(self.n_targets + 1, dtype=np.int64), none_i[:0], none_f)
+        b = self.bound
+        if b is not None:
+            lb, bsel, nb_ptr, nb_idx = (b.m_ptr, b.m_idx, b.m_dat), b.bsel, b.nb_ptr, b.nb_idx
+            agreement = b.agreement
+        else:
+            lb, bsel, nb_ptr, nb_idx = r, np.full(self.n_targets, -1, dtype=np.int64), none_i, none_i[:0]
+            agreement = 0.0
+        if n:
+            _apply_fused(np.ascontiguousarray(F.T), xs, gs, gt, *r, *lb, use_res, self.shrink == "r2",
+                         bsel, nb_ptr, nb_idx, agreement, values, out)
+        return out.reshape((self.n_targets,) + x.shape[1:])
+
     def apply(self, block: Any) -> NDArray[np.float32]:
         x = self._check(block)
         s, h, w, _ = x.shape
         params, _ = self.fit(x)
+        if self.residual is None or isinstance(self.residual, LinearPrepared):
+            return self._fused(x, params)
         out = evaluate_model(self.target_directions, params).reshape(self.n_targets, h, w, 3)
         if self.residual is not None:
             m_s = evaluate_model(self.slice_directions, params).reshape(x.shape)
@@ -194,8 +469,7 @@ class ModelPrepared(Prepared):
             raise BtfscanError("method 'model': extrapolation_bound needs the option bound=True")
         x = self._check(block)
         params, _ = self.fit(x)
-        return self.bound.values(params, np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0),
-                                 evaluate_model(self.slice_directions, params))
+        return self._fused(x, params, values=True)
 
     def maps(self, block: Any) -> dict[str, NDArray[np.float32]]:
         x = self._check(block)
@@ -331,3 +605,6 @@ class ModelMethod:
             shrink=self.shrink,
             bound=bound,
         )
+
+
+flush_if_changed(__name__, ("btfscan.reconstruct._bound", "btfscan.reconstruct._reflectance"))

@@ -15,7 +15,9 @@ end. Memory is bounded by the block size, not by the number of texels.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import uuid
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,7 @@ import numpy as np
 
 from btfscan._errors import BtfscanError
 from btfscan.geometry import btf_directions
-from btfscan.io import check_output, create_imageset, open_imageset, write_region
+from btfscan.io import cast_images, check_output, create_imageset, open_imageset, write_region
 from btfscan.reconstruct._registry import LinearPrepared, Prepared, prepare
 
 #: Output chunk length along the image axis (one view direction's 81 lights).
@@ -48,14 +50,46 @@ def to_float16(y: np.ndarray) -> np.ndarray:
         return y.astype(np.float16)
 
 
-def _cast(y: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    return to_float16(y) if dtype == np.float16 else y.astype(dtype, copy=False)
+#: What to do when a reconstructed value does not fit the output's float16.
+OVERFLOW_HINT = "reconstruct with --dtype float32 (dtype='float32'), or scale the slice set's values down"
+
+
+def _cast(y: np.ndarray, dtype: np.dtype, where: str) -> np.ndarray:
+    """``y`` as the output's ``dtype``; a finite value beyond float16's range raises the store's
+    :func:`~btfscan.io.cast_images` error naming ``where`` (the output) instead of writing ±inf."""
+    if dtype != np.float16:
+        return cast_images(y, dtype, where, hint=OVERFLOW_HINT)
+    out = to_float16(y)
+    if _beyond_float16(y):  # rare: the store's cast names the values that became ±inf (none: a near miss)
+        return cast_images(y, dtype, where, hint=OVERFLOW_HINT)
+    return out
+
+
+def _beyond_float16(y: np.ndarray) -> bool:
+    """Whether a value of ``y`` lies beyond ±65504 (±inf included; NaN ignored), via OpenCV's SIMD
+    min/max (a tenth of the cast's time); falls back to numpy."""
+    if y.size == 0:
+        return False  # (OpenCV would fail on an empty matrix)
+    try:
+        import cv2
+
+        flat = np.ascontiguousarray(y, dtype=np.float32).reshape(y.shape[0], -1)
+        lo, hi, _, _ = cv2.minMaxLoc(flat)
+        return not (-_F16_MAX <= lo and hi <= _F16_MAX)
+    except Exception:  # pragma: no cover - OpenCV missing, or a row too long for it
+        with np.errstate(invalid="ignore"):
+            return bool(np.any(np.abs(y) > _F16_MAX))
+
+
+_F16_MAX = float(np.finfo(np.float16).max)
 
 
 def _run_block(
-    src_images: str, dst_images: str, r0: int, r1: int, c0: int, c1: int, prepared: Prepared
+    src_images: str, dst_images: str, r0: int, r1: int, c0: int, c1: int, prepared: Prepared, where: str
 ) -> tuple[int, int, dict[str, np.ndarray]]:
     import zarr
+
+    where = f"{where}: texels from row {r0}, column {c0}"
 
     src = zarr.open_array(src_images, mode="r")
     x = np.ascontiguousarray(src[:, r0:r1, c0:c1, :], dtype=np.float32)
@@ -65,17 +99,17 @@ def _run_block(
         for t0 in range(0, prepared.n_targets, ROW_GROUP):
             t1 = min(t0 + ROW_GROUP, prepared.n_targets)
             y = prepared.apply_rows(x, t0, t1, out=buf[: t1 - t0])
-            write_region(dst, (t0, r0, c0, 0), _cast(y, dst.dtype))
+            write_region(dst, (t0, r0, c0, 0), _cast(y, dst.dtype, where))
     else:
         y = prepared.apply(x)
         if y.shape != (prepared.n_targets,) + x.shape[1:]:
             raise BtfscanError(f"method returned a block of shape {y.shape}, expected {(prepared.n_targets,) + x.shape[1:]}")
-        write_region(dst, (0, r0, c0, 0), _cast(y, dst.dtype))
+        write_region(dst, (0, r0, c0, 0), _cast(y, dst.dtype, where))
     maps = {k: np.asarray(v, dtype=np.float32) for k, v in (prepared.maps(x) or {}).items()}
     return r0, c0, maps
 
 
-def _run_linear_local(args_list, prepared: LinearPrepared, progress: bool, workers: int | None) -> list:
+def _run_linear_local(args_list, prepared: LinearPrepared, progress: bool, workers: int | None, where: str) -> list:
     """The linear pipeline: read tile i+1 | compute tile i's row groups | cast and write the previous group."""
     import queue
     import threading
@@ -104,7 +138,8 @@ def _run_linear_local(args_list, prepared: LinearPrepared, progress: bool, worke
             buf, t0, t1, r0, c0 = item
             try:
                 if not failure:
-                    write_region(dst, (t0, r0, c0, 0), _cast(buf[: t1 - t0], dst.dtype))
+                    write_region(dst, (t0, r0, c0, 0),
+                                 _cast(buf[: t1 - t0], dst.dtype, f"{where}: texels from row {r0}, column {c0}"))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
                 failure.append(exc)
             finally:
@@ -158,7 +193,7 @@ def _bar(total: int, progress: bool):
     return tqdm(total=total, desc="reconstruct", unit="block", disable=None if progress else True)
 
 
-def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers: int | None) -> list:
+def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers: int | None, where: str) -> list:
     import dask
     from dask.callbacks import Callback
     from threadpoolctl import threadpool_limits
@@ -166,7 +201,7 @@ def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers:
     prefix = f"btfblock-{uuid.uuid4().hex[:8]}"
     p = dask.delayed(prepared, name=f"prepared-{prefix}")
     tasks = [
-        dask.delayed(_run_block, pure=False)(*a, p, dask_key_name=f"{prefix}-{i}") for i, a in enumerate(args_list)
+        dask.delayed(_run_block, pure=False)(*a, p, where, dask_key_name=f"{prefix}-{i}") for i, a in enumerate(args_list)
     ]
     n_workers = 1 if scheduler == "synchronous" else (workers or os.cpu_count() or 1)
     with _bar(len(tasks), progress) as bar:
@@ -181,7 +216,7 @@ def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers:
             return list(dask.compute(*tasks, scheduler=scheduler, num_workers=n_workers))
 
 
-def _execute_distributed(args_list, prepared, progress: bool, scheduler: Any) -> list:
+def _execute_distributed(args_list, prepared, progress: bool, scheduler: Any, where: str) -> list:
     from distributed import Client, as_completed
 
     own = not isinstance(scheduler, Client)
@@ -191,7 +226,7 @@ def _execute_distributed(args_list, prepared, progress: bool, scheduler: Any) ->
         raise BtfscanError(f"cannot connect to the dask scheduler at {scheduler!r}: {exc}") from None
     try:
         pf = client.scatter(prepared, broadcast=True)
-        futures = [client.submit(_run_block, *a, pf, pure=False) for a in args_list]
+        futures = [client.submit(_run_block, *a, pf, where, pure=False) for a in args_list]
         with client.as_current(), _bar(len(futures), progress) as bar:
             for _ in as_completed(futures):
                 bar.update(1)
@@ -199,6 +234,19 @@ def _execute_distributed(args_list, prepared, progress: bool, scheduler: Any) ->
     finally:
         if own:
             client.close()
+
+
+@contextlib.contextmanager
+def _discard_on_data_error(writer):
+    """The writer's context; a :class:`BtfscanError` (values the output cannot hold: running again
+    cannot help) also removes the ``.partial`` store, so that nothing half-written stays. Any
+    other exception (an interrupt) leaves it for the next run to clean (``docs/conventions.md``)."""
+    try:
+        with writer:
+            yield writer
+    except BtfscanError:
+        shutil.rmtree(writer.partial_path, ignore_errors=True)
+        raise
 
 
 def reconstruct(
@@ -223,7 +271,10 @@ def reconstruct(
     ``tcp://host:8786``) or a ``distributed.Client``; the workers must see both
     paths. ``block``: texels per tile side (and the output chunk size).
     ``options`` go to the method (e.g. ``passes="mean"``). An existing store at ``out_path``
-    is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs").
+    is replaced only with ``overwrite`` (``docs/conventions.md``, "Outputs"). A value that
+    ``dtype`` float16 cannot hold (beyond 65504) stops the run with a :class:`BtfscanError`
+    naming the output and the texels (docs/errors.md, ``reconstruct-values-overflow``), and
+    nothing stays at ``out_path`` or its ``.partial``.
     """
     src = open_imageset(slice_set_path, kind="slices")
     check_output(out_path, force=overwrite, kind="imageset")
@@ -263,17 +314,18 @@ def reconstruct(
         chunks=(IMAGE_CHUNK, min(b, h), min(b, w), 3),
         overwrite=overwrite,
     )
-    with writer:
+    where = str(writer.path)
+    with _discard_on_data_error(writer):
         args_list = [
             (str(src.path / "images"), str(writer.partial_path / "images"), r0, r1, c0, c1)
             for r0, r1, c0, c1 in _tiles(h, w, b)
         ]
         if isinstance(prepared, LinearPrepared) and scheduler in (None, "threads"):
-            results = _run_linear_local(args_list, prepared, progress, workers)
+            results = _run_linear_local(args_list, prepared, progress, workers, where)
         elif scheduler is None or scheduler in ("threads", "synchronous"):
-            results = _execute_local(args_list, prepared, progress, scheduler or "threads", workers)
+            results = _execute_local(args_list, prepared, progress, scheduler or "threads", workers, where)
         else:
-            results = _execute_distributed(args_list, prepared, progress, scheduler)
+            results = _execute_distributed(args_list, prepared, progress, scheduler, where)
         full: dict[str, np.ndarray] = {}
         for r0, c0, maps in results:
             for name, m in maps.items():

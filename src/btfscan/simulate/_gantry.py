@@ -155,6 +155,11 @@ def video_format(settings: GantrySettings) -> tuple[str, str, str, str]:
         raise BtfscanError(f"video matrix {s.video_matrix!r}: expected 'auto', 'bt601' or 'bt709'")
     if int(s.display_rotation_deg) % 90:
         raise BtfscanError(f"display rotation {s.display_rotation_deg}: expected a multiple of 90 degrees")
+    if not 0.0 <= s.dropped_frames < 0.5:
+        raise BtfscanError(f"dropped frames {s.dropped_frames}: expected a share from 0 to below 0.5")
+    if s.dropped_frames and s.container == "avi":
+        raise BtfscanError("dropped frames: a variable frame rate needs timestamps, which AVI does not keep; "
+                           "expected container mp4, mov or mts")
     return s.codec, s.container, rng, mat
 
 
@@ -223,7 +228,7 @@ class _VideoWriter:
         self.planes = np.empty((H * 3 // 2, W), np.uint8)
         self.n = 0
 
-    def write(self, renderer: SliceRenderer) -> None:
+    def write(self, renderer: SliceRenderer, pts: int | None = None) -> None:
         if self.native and not self.rot:
             # JFIF YCbCr 4:2:0 computed by the renderer is what the encoder would convert rgb24 to
             buf = renderer.yuvj420()
@@ -237,7 +242,7 @@ class _VideoWriter:
             _rgb_to_yuv420(np.ascontiguousarray(rgb), self.kr, self.kb, self.full, Y, U, V)
             buf = self.planes
         vf = av.VideoFrame.from_ndarray(buf, format=self.pix)
-        vf.pts = self.n
+        vf.pts = self.n if pts is None else int(pts)  # the frame's capture time in frames of the rate
         vf.color_range, vf.colorspace = self.cc.color_range, self.cc.colorspace
         self.n += 1
         for pkt in self.stream.encode(vf):
@@ -267,6 +272,10 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
         "tvec_z", "camera_x", "camera_y", "camera_z", "light_x", "light_y", "light_z", "theta_i", "phi_i",
         "theta_v", "phi_v", "nominal_phi_v", "nominal_phi_i", "irradiance")}
     writer = _VideoWriter(video, s) if video is not None else None
+    dropped = np.zeros(sl.n_frames, bool)  # frames the camera drops (a variable frame rate)
+    if s.dropped_frames > 0 and sl.n_frames > 2:
+        dropped[1:-1] = np.random.default_rng([s.seed, 2000 + sl.index]).random(sl.n_frames - 2) < s.dropped_frames
+    written = int(np.count_nonzero(~dropped[: frames[0]])) if len(frames) else 0  # index of the next one in the video
     key_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     shutter = s.shutter_s
 
@@ -309,18 +318,24 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
             off = (int(rng.integers(0, renderer.pad)), int(rng.integers(0, renderer.pad)))
             img, meter = renderer.render(sl, f, tex, exposure=exposure, shutter=shutter, noise_offset=off,
                                          shading=shade, tex_blurred=True)
+            if dropped[f]:  # rendered (the exposure control saw it) but not recorded
+                if s.auto_exposure:
+                    exposure *= (target / max(meter, 1e-6)) ** s.ae_speed
+                if counter is not None:
+                    with counter.get_lock():
+                        counter.value += 1
+                continue
             if writer is not None:
-                writer.write(renderer)
+                writer.write(renderer, pts=f)
             t = f / s.fps
-            R, tv, C = camera_pose(scene, sl, t, f)
-            L = light_position(scene, sl, t)
+            R, tv, C, L = renderer.pose(sl, f)  # camera_pose and light_position at t, as rendered
             rvec, _ = cv2.Rodrigues(R)
             ti, pi, thv, pv = centre_directions(scene, C, L)
             E0 = float(irradiance(scene, L, scene.origin_s))
             npv = float(nominal_phi_v(scene, sl, np.array(t)))
             a_ = scene.rig.gantry.arm_offset_deg
             npi = (npv + a_) % 360.0 if sl.entry.kind == "axial" else (360.0 + a_ - npv) % 360.0
-            for name, v in (("frame", f), ("time_s", t), ("exposure", exposure), ("shutter_s", s.shutter_s),
+            for name, v in (("frame", written), ("time_s", t), ("exposure", exposure), ("shutter_s", s.shutter_s),
                             ("rvec_x", rvec[0, 0]), ("rvec_y", rvec[1, 0]), ("rvec_z", rvec[2, 0]),
                             ("tvec_x", tv[0]), ("tvec_y", tv[1]), ("tvec_z", tv[2]),
                             ("camera_x", C[0]), ("camera_y", C[1]), ("camera_z", C[2]),
@@ -328,6 +343,7 @@ def render_slice(scene: Scene, sl: SliceTruth, renderer: SliceRenderer, video: P
                             ("theta_i", ti), ("phi_i", pi), ("theta_v", thv), ("phi_v", pv),
                             ("nominal_phi_v", npv), ("nominal_phi_i", npi), ("irradiance", E0)):
                 cols[name].append(v)
+            written += 1
             if s.auto_exposure:
                 exposure *= (target / max(meter, 1e-6)) ** s.ae_speed
             if counter is not None:
@@ -478,6 +494,8 @@ def simulate(material: str, out_dir: str | os.PathLike, *, settings: GantrySetti
         raise BtfscanError(f"resolution must be even and at least 64x36, got {W}x{H}")
     if s.frames_per_slice < 2:
         raise BtfscanError("a slice needs at least 2 frames (seconds per slice × fps)")
+    if not (math.isfinite(s.chart_gain) and s.chart_gain >= 0):
+        raise BtfscanError(f"chart_gain must be a finite number >= 0, got {s.chart_gain}")
     video_format(s)
     out = check_output(out_dir, force=overwrite, kind="capture")
     t_start = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
 
 from btfscan._errors import UsageError
@@ -30,6 +31,14 @@ def _simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--container {container}: cannot hold --codec {args.codec} (M-JPEG: avi, mp4, mov; "
                          "HEVC: mp4, mov, mts; H.264: any)")
     kw.update(codec=args.codec, container=container, video_range=args.range)
+    if args.display_rotation % 90:
+        raise UsageError(f"--display-rotation must be 0, 90, 180 or 270 degrees, got {args.display_rotation}")
+    if not (math.isfinite(args.dropped_frames) and 0 <= args.dropped_frames < 0.5):
+        raise UsageError(f"--dropped-frames must be a share from 0 to below 0.5, got {args.dropped_frames}")
+    if args.dropped_frames and container == "avi":
+        raise UsageError("--dropped-frames: a variable frame rate needs timestamps, which --container avi does not "
+                         "keep (use mp4, mov or mts)")
+    kw.update(display_rotation_deg=int(args.display_rotation) % 360, dropped_frames=float(args.dropped_frames))
     if args.truth_size is not None:
         kw["truth_size"] = args.truth_size
     if args.shade_step is not None:
@@ -40,6 +49,9 @@ def _simulate(args: argparse.Namespace) -> int:
         if args.supersample < 1:
             raise UsageError(f"--supersample must be >= 1, got {args.supersample}")
         kw["render_supersample"] = args.supersample
+    if not (math.isfinite(args.chart_gain) and args.chart_gain >= 0):
+        raise UsageError(f"--chart-gain must be a number >= 0, got {args.chart_gain}")
+    kw["chart_gain"] = args.chart_gain
     if args.light_stills < 0:
         raise UsageError(f"--light-stills must be >= 0, got {args.light_stills}")
     kw.update(led_elevation_offset_deg=tuple(args.led_elevation_error), led_azimuth_offset_deg=tuple(args.led_azimuth_error),
@@ -71,6 +83,12 @@ def register(subparsers) -> None:
     p.add_argument("--range", choices=("auto", "limited", "full"), default="auto",
                    help="YCbCr range of the videos, tagged in the stream (default auto: full for mjpeg, "
                    "limited for h264/hevc)")
+    p.add_argument("--display-rotation", type=int, default=0, metavar="DEG",
+                   help="store the frames turned by -DEG with a display matrix turning them back, as a phone "
+                   "held on its side writes them (default 0; docs/capture-format.md)")
+    p.add_argument("--dropped-frames", type=float, default=0.0, metavar="SHARE",
+                   help="share of frames the camera drops at random; the others keep their capture times, a "
+                   "variable frame rate (default 0; not in avi)")
     p.add_argument("--arm-offset", type=float, default=DEFAULT_ARM_OFFSET_DEG, help="arm offset α in degrees")
     p.add_argument("--seed", type=int, default=0, help="seed of the material and of every random rig error")
     p.add_argument("--no-truth", action="store_true", help="do not write truth/")
@@ -93,6 +111,10 @@ def register(subparsers) -> None:
     p.add_argument("--light-stills", type=int, default=12, metavar="N",
                    help="stills of the light calibration recording per LED, a glossy ball on the board "
                    "(default 12; 0: none, processing then uses the nominal LEDs; docs/lights.md)")
+    p.add_argument("--chart-gain", type=float, default=1.0, metavar="G",
+                   help="the colour chart's patches as the camera sees them, relative to the chart file's "
+                   "values (default 1; 0: a chart covered by a matte black card; about 6: its light patches "
+                   "clip), to see what processing reports on a bad chart (docs/errors.md)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     add_output_options(p, what="capture folder (one with rig.toml)")
     p.set_defaults(func=_simulate)

@@ -70,7 +70,11 @@ def response_lut(response: str) -> NDArray[np.uint8]:
 # samples the board texture (albedo, black fraction), the opening's coverage and the sample's
 # radiance there; the smooth board shading is evaluated on a coarse pixel grid and upsampled;
 # one pass composes the layers and applies the camera colour matrix (``compose_linear``), another
-# exposure, sensor noise and the tone curve (``finish_frame``). Motion blur is done in the textures, not in the image (see
+# exposure, sensor noise and the tone curve (``finish_frame``); a video frame does both in one pass
+# over the rows (``compose_finish``), upsampling the coarse shading on the way, so that neither the
+# linear image nor the full-size shading goes through memory, and the board's albedo is remapped
+# from a 16-bit copy (half the bytes of float32; steps of 1/65535, far below the 8-bit output's).
+# float32 arithmetic throughout. Motion blur is done in the textures, not in the image (see
 # :func:`rotational_blur`).
 BLOCK = 8  # pixels per coarse shading-grid cell
 
@@ -97,33 +101,62 @@ def plane_map(XN, YN, Hm, half, inv_pitch, y0, y1, x0, x1, out):
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
-def compose_linear(A, G, S, M, y0, y1, x0, x1, colour, out):
+def compose_linear(A, G, S, M, y0, y1, x0, x1, colour, out, a_scale=1.0):
     """Camera-linear RGB (H, W, 3) of the layers: board albedo × Lambert shading + black fraction ×
-    black radiance, and where the opening's coverage M is > 0 (pixel box y0:y1, x0:x1) the sample."""
+    black radiance, and where the opening's coverage M is > 0 (pixel box y0:y1, x0:x1) the sample.
+    ``A`` may be fixed point (uint16): its values are multiplied by ``a_scale``."""
     H, W = out.shape[0], out.shape[1]
-    c00, c01, c02 = colour[0, 0], colour[0, 1], colour[0, 2]
-    c10, c11, c12 = colour[1, 0], colour[1, 1], colour[1, 2]
-    c20, c21, c22 = colour[2, 0], colour[2, 1], colour[2, 2]
+    f4 = np.float32  # float32 throughout: 8 lanes
+    c00, c01, c02 = f4(colour[0, 0]), f4(colour[0, 1]), f4(colour[0, 2])
+    c10, c11, c12 = f4(colour[1, 0]), f4(colour[1, 1]), f4(colour[1, 2])
+    c20, c21, c22 = f4(colour[2, 0]), f4(colour[2, 1]), f4(colour[2, 2])
+    one4 = f4(1.0)
+    q = np.float32(a_scale)
     for y in range(H):
         for x in range(W):  # the board (branch-free: vectorised)
-            sl = G[y, x, 0]
-            bf = A[y, x, 3]
-            r = A[y, x, 0] * sl + bf * G[y, x, 1]
-            g = A[y, x, 1] * sl + bf * G[y, x, 2]
-            b = A[y, x, 2] * sl + bf * G[y, x, 3]
+            sl = G[y, x, 0] * q
+            bf = np.float32(A[y, x, 3]) * q
+            r = np.float32(A[y, x, 0]) * sl + bf * G[y, x, 1]
+            g = np.float32(A[y, x, 1]) * sl + bf * G[y, x, 2]
+            b = np.float32(A[y, x, 2]) * sl + bf * G[y, x, 3]
             out[y, x, 0] = c00 * r + c01 * g + c02 * b
             out[y, x, 1] = c10 * r + c11 * g + c12 * b
             out[y, x, 2] = c20 * r + c21 * g + c22 * b
     for y in range(y0, y1):  # the sample where the opening's coverage is > 0
         for x in range(x0, x1):
-            al = min(M[y - y0, x - x0], 1.0)
+            al = min(M[y - y0, x - x0], one4)
             if al > 0.0:
                 r = S[y - y0, x - x0, 0]
                 g = S[y - y0, x - x0, 1]
                 b = S[y - y0, x - x0, 2]
-                out[y, x, 0] = al * (c00 * r + c01 * g + c02 * b) + (1 - al) * out[y, x, 0]
-                out[y, x, 1] = al * (c10 * r + c11 * g + c12 * b) + (1 - al) * out[y, x, 1]
-                out[y, x, 2] = al * (c20 * r + c21 * g + c22 * b) + (1 - al) * out[y, x, 2]
+                out[y, x, 0] = al * (c00 * r + c01 * g + c02 * b) + (one4 - al) * out[y, x, 0]
+                out[y, x, 1] = al * (c10 * r + c11 * g + c12 * b) + (one4 - al) * out[y, x, 1]
+                out[y, x, 2] = al * (c20 * r + c21 * g + c22 * b) + (one4 - al) * out[y, x, 2]
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _finish_row(row, nrow, o3, orow, idx, ex, sh, r2, zero, one, scale, half, lut):
+    """One row (flat RGB) exposed, with sensor noise ``nrow[o3:]``, clipped and toned to 8 bits."""
+    n = row.shape[0]
+    for i in range(n):  # branch-free: vectorised
+        e = max(row[i] * ex, zero)
+        e2 = min(max(e + math.sqrt(sh * e + r2) * nrow[o3 + i], zero), one)
+        idx[i] = np.int32(e2 * scale + half)
+    for i in range(n):
+        orow[i] = lut[idx[i]]
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _meter_row(lin_row, y, exposure, meter_step, cx, cy, sig2, msum, mw):
+    """The centre-weighted meter's running sum and weight, with every ``meter_step``-th pixel of
+    row ``y`` added (``lin_row`` (W, 3), linear, before noise)."""
+    for x in range(0, lin_row.shape[0], meter_step):
+        wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
+        lum = (0.2126 * min(lin_row[x, 0] * exposure, 1.0) + 0.7152 * min(lin_row[x, 1] * exposure, 1.0)
+               + 0.0722 * min(lin_row[x, 2] * exposure, 1.0))
+        msum += wgt * lum
+        mw += wgt
+    return msum, mw
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
@@ -147,19 +180,106 @@ def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
         nrow = bank[y + oy].reshape(bank.shape[1] * 3)
         o3 = 3 * ox
         orow = out[y].reshape(W * 3)
-        for i in range(W * 3):  # branch-free: vectorised
-            e = max(row[i] * ex, zero)
-            e2 = min(max(e + math.sqrt(sh * e + r2) * nrow[o3 + i], zero), one)
-            idx[i] = np.int32(e2 * scale + half)
-        for i in range(W * 3):
-            orow[i] = lut[idx[i]]
+        _finish_row(row, nrow, o3, orow, idx, ex, sh, r2, zero, one, scale, half, lut)
         if meter_step > 0 and y % meter_step == 0:
-            for x in range(0, W, meter_step):
-                wgt = math.exp(-((x - cx) ** 2 + (y - cy) ** 2) / sig2)
-                lum = (0.2126 * min(lin[y, x, 0] * exposure, 1.0) + 0.7152 * min(lin[y, x, 1] * exposure, 1.0)
-                       + 0.0722 * min(lin[y, x, 2] * exposure, 1.0))
-                msum += wgt * lum
-                mw += wgt
+            msum, mw = _meter_row(lin[y], y, exposure, meter_step, cx, cy, sig2, msum, mw)
+    return msum / mw if mw > 0 else 0.0
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def compose_finish(A, Gc, S, M, y0, y1, x0, x1, colour, a_scale, exposure, bank, oy, ox, shot, read, lut, out,
+                   meter_step):
+    """:func:`compose_linear` then :func:`finish_frame` in one pass over the rows (the same
+    arithmetic, a row of the linear image in cache instead of the whole image in memory); returns
+    the meter reading. The shading is the coarse grid ``Gc`` (one value per BLOCK × BLOCK
+    pixels), upsampled here as ``cv2.resize`` (bilinear) does: each coarse row interpolated
+    along x, then two of them along y."""
+    H, W = out.shape[0], out.shape[1]
+    nby, nbx = Gc.shape[0], Gc.shape[1]
+    inv = 1.0 / BLOCK
+    sxs = np.empty(W, np.int64)
+    fxs = np.empty(W, np.float32)
+    for x in range(W):
+        fx = np.float32((x + 0.5) * inv - 0.5)
+        sx = int(math.floor(fx))
+        fx -= np.float32(sx)
+        if sx < 0:
+            sx, fx = 0, np.float32(0.0)
+        if sx >= nbx - 1:
+            sx, fx = nbx - 1, np.float32(0.0)
+        sxs[x] = sx
+        fxs[x] = fx
+    rows = np.empty((2, W, 4), np.float32)  # coarse rows sy, sy + 1 interpolated along x
+    have = (-1, -1)
+    G = np.empty((W, 4), np.float32)
+    f4 = np.float32  # float32 throughout: 8 lanes
+    c00, c01, c02 = f4(colour[0, 0]), f4(colour[0, 1]), f4(colour[0, 2])
+    c10, c11, c12 = f4(colour[1, 0]), f4(colour[1, 1]), f4(colour[1, 2])
+    c20, c21, c22 = f4(colour[2, 0]), f4(colour[2, 1]), f4(colour[2, 2])
+    one4 = f4(1.0)
+    q = np.float32(a_scale)
+    lin = np.empty((W, 3), np.float32)
+    row = lin.reshape(W * 3)
+    msum = 0.0
+    mw = 0.0
+    cx = 0.5 * W
+    cy = 0.5 * H
+    sig2 = 2.0 * (0.3 * W) ** 2
+    f = np.float32
+    ex, sh, r2, zero, one = f(exposure), f(shot), f(read * read), f(0.0), f(1.0)
+    scale = f(LUT_SIZE - 1)
+    half = f(0.5)
+    idx = np.empty(W * 3, np.int32)
+    for y in range(H):
+        fy = np.float32((y + 0.5) * inv - 0.5)
+        sy = int(math.floor(fy))
+        fy -= np.float32(sy)
+        if sy < 0:
+            sy, fy = 0, np.float32(0.0)
+        if sy >= nby - 1:
+            sy, fy = nby - 1, np.float32(0.0)
+        sy1 = min(sy + 1, nby - 1)
+        if have != (sy, sy1):
+            for k in range(2):
+                src = sy if k == 0 else sy1
+                for x in range(W):
+                    a1 = fxs[x]
+                    a0 = np.float32(1.0) - a1
+                    j = sxs[x]
+                    j1 = min(j + 1, nbx - 1)
+                    for c in range(4):
+                        rows[k, x, c] = Gc[src, j, c] * a0 + Gc[src, j1, c] * a1
+            have = (sy, sy1)
+        b1 = fy
+        b0 = np.float32(1.0) - b1
+        for x in range(W):
+            for c in range(4):
+                G[x, c] = rows[0, x, c] * b0 + rows[1, x, c] * b1
+        for x in range(W):  # the board (branch-free: vectorised)
+            sl = G[x, 0] * q
+            bf = np.float32(A[y, x, 3]) * q
+            r = np.float32(A[y, x, 0]) * sl + bf * G[x, 1]
+            g = np.float32(A[y, x, 1]) * sl + bf * G[x, 2]
+            b = np.float32(A[y, x, 2]) * sl + bf * G[x, 3]
+            lin[x, 0] = c00 * r + c01 * g + c02 * b
+            lin[x, 1] = c10 * r + c11 * g + c12 * b
+            lin[x, 2] = c20 * r + c21 * g + c22 * b
+        if y0 <= y < y1:  # the sample where the opening's coverage is > 0
+            for x in range(x0, x1):
+                al = min(M[y - y0, x - x0], one4)
+                if al > 0.0:
+                    r = S[y - y0, x - x0, 0]
+                    g = S[y - y0, x - x0, 1]
+                    b = S[y - y0, x - x0, 2]
+                    lin[x, 0] = al * (c00 * r + c01 * g + c02 * b) + (one4 - al) * lin[x, 0]
+                    lin[x, 1] = al * (c10 * r + c11 * g + c12 * b) + (one4 - al) * lin[x, 1]
+                    lin[x, 2] = al * (c20 * r + c21 * g + c22 * b) + (one4 - al) * lin[x, 2]
+        nrow = bank[y + oy].reshape(bank.shape[1] * 3)
+        o3 = 3 * ox
+        orow = out[y].reshape(W * 3)
+        _finish_row(row, nrow, o3, orow, idx, ex, sh, r2, zero, one, scale, half, lut)
+        if meter_step > 0 and y % meter_step == 0:
+            msum, mw = _meter_row(lin, y, exposure, meter_step, cx, cy, sig2, msum, mw)
     return msum / mw if mw > 0 else 0.0
 
 
@@ -308,6 +428,7 @@ def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, NDArray, flo
     opening = np.zeros((n, n), np.float32)
     chart = load_chart()
     centres = chart.patch_centers_mm(rig.chart)
+    chart_rgb = np.asarray(chart.rgb, np.float32) * np.float32(s.chart_gain)
     hp = rig.chart.patch_mm / 2
     for oy in range(ss):
         for ox in range(ss):
@@ -324,7 +445,7 @@ def board_textures(scene: Scene, pitch_mm: float) -> tuple[NDArray, NDArray, flo
             a[white | dot] = s.white_albedo
             a[base] = s.base_albedo
             black &= ~dot
-            for (cxm, cym), rgb in zip(centres, chart.rgb):
+            for (cxm, cym), rgb in zip(centres, chart_rgb):
                 ix = np.nonzero(np.abs(x - cxm) <= hp)[0]
                 iy = np.nonzero(np.abs(y - cym) <= hp)[0]
                 if ix.size and iy.size:
@@ -383,9 +504,11 @@ class SliceRenderer:
         self.yuv = np.empty((H * 3 // 2, W), np.uint8)
         self.lin = np.empty((H, W, 3), np.float32)
         self._amap = np.empty((H, W, 2), np.float32)
-        self._A = np.empty((H, W, 4), np.float32)
+        self._A = np.empty((H, W, 4), np.uint16)
         self._G = np.empty((nby * BLOCK, nbx * BLOCK, 4), np.float32)
         self._blurred: dict = {}
+        self._board16: tuple = (None, None)
+        self._pose: tuple = (None, None)
 
     # -- per-frame pieces -----------------------------------------------------------------
     def sample_texture(self, C: NDArray, L: NDArray) -> NDArray[np.float32]:
@@ -422,10 +545,14 @@ class SliceRenderer:
         return np.ascontiguousarray(np.concatenate([E[..., None], fb * E[..., None]], -1), dtype=np.float32)
 
     def pose(self, sl: SliceTruth, frame: int):
-        """Mid-exposure camera pose and LED position of a frame: (R, t, C, L)."""
-        t_mid = frame / self.scene.settings.fps
-        R, t, C = camera_pose(self.scene, sl, t_mid, frame)
-        return R, t, C, light_position(self.scene, sl, t_mid)
+        """Mid-exposure camera pose and LED position of a frame: (R, t, C, L); the last frame's is
+        kept (the frame's render and its truth row both ask for it)."""
+        key = (id(sl), sl.index, int(frame))
+        if self._pose[0] != key:
+            t_mid = frame / self.scene.settings.fps
+            R, t, C = camera_pose(self.scene, sl, t_mid, frame)
+            self._pose = (key, (R, t, C, light_position(self.scene, sl, t_mid)))
+        return self._pose[1]
 
     # -- motion blur ----------------------------------------------------------------------
     def blur_span_deg(self, sl: SliceTruth, shutter: float) -> float:
@@ -440,32 +567,51 @@ class SliceRenderer:
             self._blurred = {key: (rotational_blur(self.alb, span), rotational_blur(self.opening, span))}
         return self._blurred[key]
 
+    def board_layers16(self, sl: SliceTruth, shutter: float) -> tuple[NDArray[np.uint16], float, NDArray]:
+        """:meth:`board_layers` with the albedo in 16-bit fixed point (value = stored / 65535, steps
+        far below the 8-bit output's): half the bytes the per-frame remap reads; returns (albedo,
+        scale, opening coverage). Albedos above 1 (a chart made brighter with ``chart_gain``) keep
+        float32, scale 1."""
+        key = (sl.index, float(shutter))
+        if self._board16[0] != key:
+            alb, opening = self.board_layers(sl, shutter)
+            if float(alb.max()) <= 1.0 and float(alb.min()) >= 0.0:
+                q = np.round(alb * np.float32(65535.0)).astype(np.uint16)
+                self._board16 = (key, (np.ascontiguousarray(q), 1.0 / 65535.0, opening))
+            else:
+                self._board16 = (key, (alb, 1.0, opening))
+        return self._board16[1]
+
     def blur_sample(self, sl: SliceTruth, tex: NDArray, shutter: float) -> NDArray[np.float32]:
         """The sample's radiance rotationally blurred over the exposure (about the rotation axis)."""
         return rotational_blur(np.ascontiguousarray(tex, np.float32), self.blur_span_deg(sl, shutter))
 
     # -- frames -----------------------------------------------------------------------------
-    def _layers(self, sl: SliceTruth, frame: int, tex: NDArray, shutter: float, C_L, shading, tex_blurred):
-        """The remapped layers of a frame: board albedo A, shading G, and in the opening's pixel
-        box (y0, y1, x0, x1) the sample S and the opening coverage M."""
+    def _layers(self, sl: SliceTruth, frame: int, tex: NDArray, shutter: float, C_L, shading, tex_blurred,
+                coarse: bool = False):
+        """The remapped layers of a frame: board albedo A (and its scale), shading G (with
+        ``coarse``, the coarse grid that is upsampled to G), and in the opening's pixel box
+        (y0, y1, x0, x1) the sample S and the opening coverage M."""
         R, t, C, L = self.pose(sl, frame)
         if C_L is not None:
             C, L = C_L
         Hb, Hs = plane_homographies(self.scene, R, t)
-        alb, opening = self.board_layers(sl, shutter)
+        alb16, a_scale, opening = self.board_layers16(sl, shutter)
         if shutter > 0 and not tex_blurred:
             tex = self.blur_sample(sl, tex, shutter)
         H, W = self.H, self.W
         plane_map(self.XN, self.YN, Hb, self.b_half, 1.0 / self.b_p, 0, H, 0, W, self._amap)
-        A = cv2.remap(alb, self._amap, None, cv2.INTER_LINEAR, dst=self._A, borderMode=cv2.BORDER_CONSTANT,
-                      borderValue=self.border_value)
+        A = cv2.remap(alb16, self._amap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                      dst=self._A if alb16.dtype == self._A.dtype else None,
+                      borderValue=tuple(v / a_scale for v in self.border_value))
         # smooth shading: the board-plane grid sampled at the coarse pixel grid, upsampled
         S4 = shading if shading is not None else self.board_shading(C, L)
         q = self.coarse_rays @ Hb.T
         gmap = np.stack([(q[..., 0] / q[..., 2] + self.g_half) / self.g_p,
                          (self.g_half - q[..., 1] / q[..., 2]) / self.g_p], -1).astype(np.float32)
         Gc = cv2.remap(S4, gmap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        G = cv2.resize(Gc, (self._G.shape[1], self._G.shape[0]), dst=self._G, interpolation=cv2.INTER_LINEAR)[:H, :W]
+        G = Gc if coarse else cv2.resize(Gc, (self._G.shape[1], self._G.shape[0]), dst=self._G,
+                                         interpolation=cv2.INTER_LINEAR)[:H, :W]
         # the opening (and its blurred edge) seen in the frame: a pixel box around its projection
         y0, y1, x0, x1 = self._opening_box(R, t, self.blur_span_deg(sl, shutter))
         if y1 > y0 and x1 > x0:
@@ -479,7 +625,7 @@ class SliceRenderer:
             S = np.zeros((1, 1, 3), np.float32)
             M = np.zeros((1, 1), np.float32)
             y0 = y1 = x0 = x1 = 0
-        return A, G, S, M, (y0, y1, x0, x1)
+        return A, G, S, M, (y0, y1, x0, x1), a_scale
 
     def _opening_box(self, R: NDArray, t: NDArray, span_deg: float) -> tuple[int, int, int, int]:
         """Pixel box (y0, y1, x0, x1) holding every pixel whose board point can see the sample."""
@@ -506,8 +652,8 @@ class SliceRenderer:
 
         ``tex``: the sample's radiance (:meth:`sample_texture`), blurred here unless
         ``tex_blurred``; ``shading``: the board shading (:meth:`board_shading`) if precomputed."""
-        A, G, S, M, (y0, y1, x0, x1) = self._layers(sl, frame, tex, shutter, C_L, shading, tex_blurred)
-        compose_linear(A, G, S, M, y0, y1, x0, x1, self.scene.colour, self.lin)
+        A, G, S, M, (y0, y1, x0, x1), a_scale = self._layers(sl, frame, tex, shutter, C_L, shading, tex_blurred)
+        compose_linear(A, G, S, M, y0, y1, x0, x1, self.scene.colour, self.lin, a_scale)
         return self.lin
 
     def render(self, sl: SliceTruth, frame: int, tex: NDArray, *, exposure: float, shutter: float,
@@ -515,10 +661,11 @@ class SliceRenderer:
                tex_blurred: bool = False) -> tuple[NDArray[np.uint8], float]:
         """Render frame ``frame`` of slice ``sl`` with sample texture ``tex``; returns (uint8 image, meter)."""
         s = self.scene.settings
-        lin = self.render_lin(sl, frame, tex, shutter=shutter, C_L=C_L, shading=shading, tex_blurred=tex_blurred)
-        meter = finish_frame(lin, float(exposure), self.bank, int(noise_offset[0]), int(noise_offset[1]),
-                             float(s.noise_shot if noise else 0.0), float(s.noise_read if noise else 0.0),
-                             self.lut, self.out_u8, 4)
+        A, Gc, S, M, (y0, y1, x0, x1), a_scale = self._layers(sl, frame, tex, shutter, C_L, shading, tex_blurred,
+                                                             coarse=True)
+        meter = compose_finish(A, Gc, S, M, y0, y1, x0, x1, self.scene.colour, a_scale, float(exposure), self.bank,
+                               int(noise_offset[0]), int(noise_offset[1]), float(s.noise_shot if noise else 0.0),
+                               float(s.noise_read if noise else 0.0), self.lut, self.out_u8, 4)
         return self.out_u8, float(meter)
 
     def yuvj420(self) -> NDArray[np.uint8]:

@@ -79,11 +79,18 @@ class GantrySettings:
     video_crf: int = 16  # H.264/HEVC constant-rate quality (x264/x265 CRF; lower is better)
     gop_seconds: float = 1.0  # H.264/HEVC key frame interval (cameras: 0.5-1 s)
     display_rotation_deg: int = 0  # frames stored turned by −this, with a display matrix turning them back
+    # share of frames the camera drops (at random, seeded; never the first or last): the others keep
+    # their capture times as timestamps, a variable frame rate as phones record
+    dropped_frames: float = 0.0
     led_colour: tuple[float, float, float] = (1.0, 0.97, 0.92)
     camera_matrix_rgb: tuple[tuple[float, float, float], ...] = (
         (1.04, -0.03, -0.01), (-0.02, 1.03, -0.01), (0.00, -0.04, 1.08))
     white_albedo: float = 0.88
     base_albedo: float = 0.30
+    # the colour chart's patches as the camera sees them, relative to the chart file's values
+    # (targets/chart.toml): 1 the chart as made; 0 a chart covered by a matte black card (never
+    # visible); 40 a chart far too bright for the exposure, clipped in every frame
+    chart_gain: float = 1.0
     led_beam_deg: float = 20.0  # full width at half maximum of the frosted 20° optics
     # the material and the board's shading are rendered exactly at key frames at most this many
     # degrees of arm rotation apart and blended linearly between (0: every frame). At 6° the

@@ -59,6 +59,7 @@ from btfscan.studies._process_accuracy import (
     error_budget,
     model_images,
     target_summary,
+    true_image_directions,
     write_docs_table as write_accuracy_table,
 )
 from btfscan.studies._quality import (
@@ -115,6 +116,7 @@ __all__ = [
     "run_comparison",
     "score",
     "target_summary",
+    "true_image_directions",
     "write_accuracy_table",
     "write_comparison_markdown",
     "write_design",

@@ -16,7 +16,7 @@ import numpy as np
 
 from btfscan._errors import BtfscanError
 from btfscan.evaluate import evaluate
-from btfscan.geometry import circular_difference
+from btfscan.geometry import SliceKind, circular_difference, wrap_degrees
 from btfscan.io import (
     load_capture,
     load_truth,
@@ -229,6 +229,22 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     material at the texel centres, and the processed images are sampled bicubically there; this
     also counts texture detail finer than the camera resolves (0.40 camera pixels per crop pixel
     across the tilt at θv = 65° for the simulator's camera), which no camera on this rig records.
+
+    Two sparse paths (docs/lights.md, "Processed captures, end to end"):
+
+    * ``psnr_sparse_db``: the nominal rig's 240 sparse samples (``simulate.sparse_slices``, paper
+      §IV-C), the same for every capture of the material; ``psnr_gap_db`` is against it, so it also
+      counts what this rig's own directions change in the reconstruction (LEDs off their nominal
+      elevations, its own frames);
+    * ``psnr_sparse_rig_db``: this rig's ideal samples, the material at the true directions of the
+      slice set's own images (:func:`true_image_directions`), labelled with them, the same texels;
+      ``psnr_gap_rig_db`` is against it: what the processing loses (registration, blur, noise,
+      compensation, the direction labels' errors), the rig's own directions being equal on both
+      sides; ``psnr_rig_loss_db`` = ``psnr_sparse_db`` − ``psnr_sparse_rig_db``; ``image_rel_rms_rig``
+      is the processed texels' RMS difference from this rig's ideal ones relative to their mean
+      (before the reconstruction, which amplifies it more the closer the measured elevations lie
+      together). Only for a slice set that records its frames (``frame_index``, as ``btfscan
+      process`` writes).
     """
     import tomllib
 
@@ -276,15 +292,51 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
     alpha = ds.slices[0].arm_offset
     sp = sparse_slices(material, work / "sparse.zarr", size=n, arm_offset=alpha, pitch_mm=pitch, seed=seed,
                        supersample=ss, progress=progress, overwrite=True)
+    paths = {"process": small, "sparse": sp}
+    ideal = true_image_directions(capture_dir, slices_path)
+    if ideal is not None:
+        rig_imgs = np.concatenate([material.evaluate(ideal[k:k + 32], size=n, pitch_mm=pitch, supersample=ss)
+                                   for k in range(0, len(ideal), 32)])  # bounded memory
+        paths["sparse_rig"] = write_imageset(work / "sparse-rig.zarr", rig_imgs, ideal, kind="slices",
+                                             sampling="slices", slice_index=ds.slice_index, slices=ds.slices,
+                                             pixel_pitch_mm=pitch, dtype="float32", overwrite=True)
     out = {}
-    for name, src in (("process", small), ("sparse", sp)):
+    for name, src in paths.items():
         btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress, overwrite=True)
         r = evaluate(ref_path, btf, progress=progress)
         out[f"psnr_{name}_db"] = float(r["psnr_db"])
     out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
+    if ideal is not None:
+        out["psnr_gap_rig_db"] = out["psnr_sparse_rig_db"] - out["psnr_process_db"]
+        out["psnr_rig_loss_db"] = out["psnr_sparse_db"] - out["psnr_sparse_rig_db"]
+        # the same comparison before any reconstruction: the processed texels against the ideal ones
+        diff = np.asarray(imgs, np.float64) - np.asarray(rig_imgs, np.float64)
+        out["image_rel_rms_rig"] = float(np.sqrt(np.mean(diff ** 2)) / np.mean(rig_imgs))
     out["method"] = method
     out["texels"] = texels
     return out
+
+
+def true_image_directions(capture_dir: str | os.PathLike, slices_path: str | os.PathLike) -> np.ndarray | None:
+    """The true directions (N, 4) of a processed slice set's images, from the capture's truth
+    (``truth/frames.csv``): the light and view directions of each image's frame at the sample
+    centre, moved along its slice to the image's labelled camera azimuth φv (a grid image's label,
+    the mean of the frames around it; the coupling keeps φi − φv on an axial slice, φi + φv on a
+    diagonal one, paper §IV-C; ``docs/conventions.md``). What a processing without any error labels the
+    image with. None for a slice set without ``frame_index`` (one not written by ``btfscan process``).
+    """
+    import zarr
+
+    g = zarr.open_group(str(Path(slices_path)), mode="r")
+    if "frame_index" not in g:
+        return None
+    _, _, cols, ds, _, _, rows = _with_truth(capture_dir, slices_path)
+    label = np.asarray(ds.directions, np.float64)
+    shift = circular_difference(label[:, 3], np.asarray(cols["phi_v"], np.float64)[rows])
+    sign = np.array([1.0 if ds.slices[i].kind is SliceKind.AXIAL else -1.0 for i in ds.slice_index])
+    return np.column_stack([np.asarray(cols["theta_i"], np.float64)[rows],
+                            wrap_degrees(np.asarray(cols["phi_i"], np.float64)[rows] + sign * shift),
+                            np.asarray(cols["theta_v"], np.float64)[rows], wrap_degrees(label[:, 3])])
 
 
 def area_resample(ds, n: int, pitch: float) -> np.ndarray:
