@@ -1,4 +1,4 @@
-"""Factorised BTF of a 300² crop (issue: build ≤ 60 s, peak memory ≤ 3 GB, PSNR ≥ 40 dB linear at the default K).
+"""Factorised BTF of a 300² crop (targets: build ≤ 60 s, peak memory ≤ 3 GB, PSNR ≥ 40 dB linear at the default K).
 
 The dense BTF is fabric38's sparse slices (``btfscan sparse``) reconstructed with the
 additive method (fast); the factorisation runs in a fresh subprocess so its peak RSS

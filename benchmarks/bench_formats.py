@@ -1,4 +1,4 @@
-"""Interchange formats: Bonn UBO2014 export and import of a 128² BTF (issue: export ≤ 20 s, import ≤ 10 s,
+"""Interchange formats: Bonn UBO2014 export and import of a 128² BTF (targets: export ≤ 20 s, import ≤ 10 s,
 btf-extractor reads the same values within the factorisation's stated error).
 
 The BTF is fabric38's sparse slices reconstructed with the additive method (as in bench_compress).

@@ -4,7 +4,7 @@ same videos decoded once at full size (PyAV, two processes; ``benchmarks/limits.
 
 Two captures of fabric38 from the virtual gantry: M-JPEG in AVI (the paper's camera) and H.264 in
 MP4 (limited range, a key frame a second: what most cameras write). Each is made once under
-``out_dir`` and reused. Issue targets: ≤ 45 s must, ≤ 3× the decode (≈ 25 s) goal, for both.
+``out_dir`` and reused. Targets: ≤ 45 s must, ≤ 3× the decode (≈ 25 s) goal, for both.
 ``BTFSCAN_BENCH_PROCESS_SECONDS`` (default 30) shortens the slices; ``BTFSCAN_BENCH_PROCESS_CODECS``
 (default ``mjpeg,h264``) picks the captures.
 

@@ -1,6 +1,6 @@
 """The BTF viewer (``btfscan view``, docs/viewer.md): time from opening the page to its first frame.
 
-Goal (issue "In the browser"): a 128 × 128-texel BTF on screen within 1.5 s of opening the page,
+Goal: a 128 × 128-texel BTF on screen within 1.5 s of opening the page,
 measured in the browser (``performance.now()`` when the page has drawn and finished its first frame,
 from the navigation's start). Headless chromium draws with SwiftShader (WebGL2 on the CPU), so this
 machine's load weighs on it: the limit beside it is the same browser opening a page that only
