@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from btfscan import BtfscanError
+from tests.helpers.captures import linked_capture
 
 pytestmark = pytest.mark.xdist_group("processed-capture")
 
@@ -33,14 +34,7 @@ def _variant(processed_capture, tmp: Path) -> tuple[Path, Path]:
     """(capture folder, output) of a copy of the processed capture: every file a link to the
     original, the output's stage cache a copy of the original run's."""
     cap0, out0 = processed_capture
-    cap = tmp / "cap"
-    for p in sorted(cap0.rglob("*")):
-        q = cap / p.relative_to(cap0)
-        if p.is_dir():
-            q.mkdir(parents=True, exist_ok=True)
-        else:
-            q.parent.mkdir(parents=True, exist_ok=True)
-            q.symlink_to(p)
+    cap = linked_capture(cap0, tmp / "cap")
     out = tmp / "s.zarr"
     work0, work = Path(str(out0) + ".work"), Path(str(out) + ".work")
     work.mkdir()

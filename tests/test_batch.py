@@ -15,6 +15,7 @@ from btfscan import BtfscanError
 from btfscan.batch import BTF, RECORD, SLICES, capture_fingerprint, run_batch
 from btfscan.process import ProcessSettings
 from btfscan.reconstruct import reconstruct
+from tests.helpers.captures import linked_capture
 
 #: the settings the session's tiny captures were processed with (tests/conftest.py, TINY_SETTINGS)
 SETTINGS = ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48)
@@ -47,19 +48,6 @@ def cluster():
         yield client
 
 
-def _linked_copy(src: Path, dst: Path) -> Path:
-    """Another capture folder of the same recording: a symbolic link per file (the stage cache,
-    keyed by the resolved files, holds its stages as it holds the original's)."""
-    for p in sorted(src.rglob("*")):
-        q = dst / p.relative_to(src)
-        if p.is_dir():
-            q.mkdir(parents=True, exist_ok=True)
-        else:
-            q.parent.mkdir(parents=True, exist_ok=True)
-            q.symlink_to(p)
-    return dst
-
-
 @pytest.mark.xdist_group("tiny-mjpeg-avi-limited")
 @pytest.mark.filterwarnings("ignore:Port 8787 is already in use:UserWarning")  # another cluster's dashboard
 def test_batch_matches_single_runs_and_resumes(tiny_capture, cluster, tmp_path, run_cli, capsys):
@@ -67,7 +55,7 @@ def test_batch_matches_single_runs_and_resumes(tiny_capture, cluster, tmp_path, 
 
     cap, single = tiny_capture(*FORMAT)
     # a second capture: the same recording in another folder (its own outputs, same results)
-    cap_b = _linked_copy(cap, tmp_path / "second")
+    cap_b = linked_capture(cap, tmp_path / "second")
     ref_btf = reconstruct(single, tmp_path / "single-btf.zarr", progress=False)
     out = tmp_path / "batch"
     # Both captures start from the single run's stage cache, as an interrupted batch would: the

@@ -30,6 +30,7 @@ from btfscan.process import (
     variable_rate,
     video_info,
 )
+from tests.helpers.captures import linked_capture
 
 W, H = 64, 48
 KRB = {"bt601": (0.299, 0.114), "bt709": (0.2126, 0.0722)}
@@ -262,14 +263,7 @@ def _linked_variant(cap0, out0, tmp):
     output starting from a copy of the original run's stage cache."""
     import shutil
 
-    cap = tmp / "cap"
-    for p in sorted(cap0.rglob("*")):
-        q = cap / p.relative_to(cap0)
-        if p.is_dir():
-            q.mkdir(parents=True, exist_ok=True)
-        else:
-            q.parent.mkdir(parents=True, exist_ok=True)
-            q.symlink_to(p)
+    cap = linked_capture(cap0, tmp / "cap")
     out = tmp / "s.zarr"
     shutil.copytree(str(out0) + ".work", str(out) + ".work")
     return cap, out

@@ -887,17 +887,25 @@ def _decode_error(path, idx, exc) -> BtfscanError:
     return BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})")
 
 
+def _next_or_none(items, path, idx):
+    """The next packet or frame of ``items``, None at the stream's end; a decoding error names the
+    file and the frame ``idx``."""
+    try:
+        return next(items)
+    except StopIteration:
+        return None
+    except Exception as exc:
+        raise _decode_error(path, idx, exc) from None
+
+
 def _intra_frames(container, st, want: list[int], path):
     """(index, frame) of the wanted frames of an intra-only stream, decoding only their packets."""
     wanted, last, idx = set(want), want[-1], 0
     packets = container.demux(st)
     while idx <= last:
-        try:
-            pkt = next(packets)
-        except StopIteration:
+        pkt = _next_or_none(packets, path, idx)
+        if pkt is None:
             return
-        except Exception as exc:
-            raise _decode_error(path, idx, exc) from None
         if pkt.size == 0:
             continue
         if idx in wanted:
@@ -915,12 +923,9 @@ def _sequential_frames(container, st, want: list[int], path):
     wanted, last, idx = set(want), want[-1], 0
     frames = _counted(path, "full", container.decode(st))
     while idx <= last:
-        try:
-            fr = next(frames)
-        except StopIteration:
+        fr = _next_or_none(frames, path, idx)
+        if fr is None:
             return
-        except Exception as exc:
-            raise _decode_error(path, idx, exc) from None
         if idx in wanted:
             yield idx, fr
         idx += 1
@@ -961,12 +966,9 @@ def _seek_frames(container, st, want: list[int], scan: FrameScan, path):
             if first is not None:
                 (i, fr), first = first, None
             else:
-                try:
-                    fr = next(frames)
-                except StopIteration:
+                fr = _next_or_none(frames, path, k)
+                if fr is None:
                     return
-                except Exception as exc:
-                    raise _decode_error(path, k, exc) from None
                 i = index_of.get(-1 if fr.pts is None else int(fr.pts))
                 if i is None:
                     continue  # a frame the scan did not see

@@ -135,6 +135,14 @@ def compose_linear(A, G, S, M, y0, y1, x0, x1, colour, out, a_scale=1.0):
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _finish_constants(H, W, exposure, shot, read):
+    """The meter's centre and Gaussian width, and the float32 constants of :func:`_finish_row`."""
+    f = np.float32
+    return (0.5 * W, 0.5 * H, 2.0 * (0.3 * W) ** 2, f(exposure), f(shot), f(read * read), f(0.0), f(1.0),
+            f(LUT_SIZE - 1), f(0.5))
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _finish_row(row, nrow, o3, orow, idx, ex, sh, r2, zero, one, scale, half, lut):
     """One row (flat RGB) exposed, with sensor noise ``nrow[o3:]``, clipped and toned to 8 bits."""
     n = row.shape[0]
@@ -167,13 +175,7 @@ def finish_frame(lin, exposure, bank, oy, ox, shot, read, lut, out, meter_step):
     H, W = lin.shape[0], lin.shape[1]
     msum = 0.0
     mw = 0.0
-    cx = 0.5 * W
-    cy = 0.5 * H
-    sig2 = 2.0 * (0.3 * W) ** 2
-    f = np.float32
-    ex, sh, r2, zero, one = f(exposure), f(shot), f(read * read), f(0.0), f(1.0)
-    scale = f(LUT_SIZE - 1)
-    half = f(0.5)
+    cx, cy, sig2, ex, sh, r2, zero, one, scale, half = _finish_constants(H, W, exposure, shot, read)
     idx = np.empty(W * 3, np.int32)
     for y in range(H):
         row = lin[y].reshape(W * 3)
@@ -222,13 +224,7 @@ def compose_finish(A, Gc, S, M, y0, y1, x0, x1, colour, a_scale, exposure, bank,
     row = lin.reshape(W * 3)
     msum = 0.0
     mw = 0.0
-    cx = 0.5 * W
-    cy = 0.5 * H
-    sig2 = 2.0 * (0.3 * W) ** 2
-    f = np.float32
-    ex, sh, r2, zero, one = f(exposure), f(shot), f(read * read), f(0.0), f(1.0)
-    scale = f(LUT_SIZE - 1)
-    half = f(0.5)
+    cx, cy, sig2, ex, sh, r2, zero, one, scale, half = _finish_constants(H, W, exposure, shot, read)
     idx = np.empty(W * 3, np.int32)
     for y in range(H):
         fy = np.float32((y + 0.5) * inv - 0.5)
