@@ -31,12 +31,10 @@ from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from btfscan.reconstruct._numba_cache import flush_if_changed
-from btfscan.reconstruct._reflectance import _frame, direction_geometry
+from btfscan.reconstruct._reflectance import direction_geometry
 
 #: Half-angle (degrees) of the cone of half-vectors around a target's in which samples bound its lobe.
 DEFAULT_CONE_DEG = 15.0
@@ -89,130 +87,11 @@ def half_vector_neighbours(slice_directions: ArrayLike, target_directions: Array
     return indptr, np.nonzero(near)[1].astype(np.int64)
 
 
-@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _factors(p, fr, c, lx, ly, lz, vx, vy, vz, lv, f5):
-    """(d_r, d_g, d_b, g): the fitted diffuse + retro terms and the lobe's G·F/(F0·v·n) at one direction pair.
-
-    ``c`` = (αx², αy², 1/w, 1/F0 − 1) of the texel."""
-    nx, ny, nz, ux, uy, uz, wx, wy, wz = fr
-    ax2, ay2, iw, f0c = c
-    ln = lx * nx + ly * ny + lz * nz
-    if ln <= 0.0:
-        return 0.0, 0.0, 0.0, 0.0
-    z = 1.0 + (1.0 - lv) * iw
-    r = ln / (z * z)
-    d0 = p[7] * ln + p[13] * r
-    d1 = p[8] * ln + p[14] * r
-    d2 = p[9] * ln + p[15] * r
-    vn = vx * nx + vy * ny + vz * nz
-    if vn <= 1e-4:
-        return d0, d1, d2, 0.0
-    lu = lx * ux + ly * uy + lz * uz
-    lw = lx * wx + ly * wy + lz * wz
-    vu = vx * ux + vy * uy + vz * uz
-    vw = vx * wx + vy * wy + vz * wz
-    G = 2.0 / (math.sqrt(1.0 + (lu * lu * ax2 + lw * lw * ay2) / (ln * ln))
-               + math.sqrt(1.0 + (vu * vu * ax2 + vw * vw * ay2) / (vn * vn)))
-    F = 1.0 + f0c * f5
-    return d0, d1, d2, G * F / max(vn, _VN_FLOOR)
-
-
-@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
-def _bound_all(params, X, agree, gs, gt, tsel, nb_ptr, nb_idx, l_ptr, l_idx, l_dat, out, clamp):
-    """Per texel n: U (len(tsel), 3) at the targets ``tsel``; ``clamp``: out[tsel] = min(out, U), else out[tsel] = U
-    (the lobe part scaled by 1/κ where every neighbour confirms the fit).
-
-    X (S, N, 3) samples, agree (S, N) whether each sample confirms the fit, gs (S, 11) / gt (T, 11)
-    direction geometry, nb_* the half-vector neighbours of each selected target (CSR over tsel),
-    l_* the linear method's rows of the selected targets.
-    """
-    S = X.shape[0]
-    N = X.shape[1]
-    for n in nb.prange(N):
-        p = params[n]
-        fr = _frame(p[:7])
-        c = (math.exp(2.0 * p[3]), math.exp(2.0 * p[4]), math.exp(-p[6]), 1.0 / p[5] - 1.0)
-        x = np.empty((S, 3))
-        q = np.zeros((S, 3))
-        ok = np.empty(S, dtype=np.bool_)
-        for s in range(S):
-            x[s, 0] = X[s, n, 0]
-            x[s, 1] = X[s, n, 1]
-            x[s, 2] = X[s, n, 2]
-            ok[s] = agree[s, n]
-            d0, d1, d2, g = _factors(p, fr, c, gs[s, 0], gs[s, 1], gs[s, 2], gs[s, 3], gs[s, 4], gs[s, 5],
-                                     gs[s, 9], gs[s, 10])
-            if g > 1e-6:
-                q[s, 0] = max(x[s, 0] - d0, 0.0) / g
-                q[s, 1] = max(x[s, 1] - d1, 0.0) / g
-                q[s, 2] = max(x[s, 2] - d2, 0.0) / g
-        for j in range(tsel.shape[0]):
-            t = tsel[j]
-            if clamp:
-                # cheap exit: at or below the fitted diffuse + retro terms (≤ B_t) nothing is clamped
-                o0 = out[t, n, 0]
-                o1 = out[t, n, 1]
-                o2 = out[t, n, 2]
-                if o0 <= 0.0 and o1 <= 0.0 and o2 <= 0.0:
-                    continue
-                ln = gt[t, 0] * fr[0] + gt[t, 1] * fr[1] + gt[t, 2] * fr[2]
-                if ln > 0.0:
-                    z = 1.0 + (1.0 - gt[t, 9]) * c[2]
-                    r = ln / (z * z)
-                    if o0 <= p[7] * ln + p[13] * r and o1 <= p[8] * ln + p[14] * r and o2 <= p[9] * ln + p[15] * r:
-                        continue
-            # a fit confirmed by every neighbour may exceed the lobe bound by at most 1/κ: the
-            # confirming samples must see at least κ of the lobe's facet density at the target
-            trusted = nb_ptr[j + 1] > nb_ptr[j]
-            for k in range(nb_ptr[j], nb_ptr[j + 1]):
-                if not ok[nb_idx[k]]:
-                    trusted = False
-                    break
-            d0, d1, d2, g = _factors(p, fr, c, gt[t, 0], gt[t, 1], gt[t, 2], gt[t, 3], gt[t, 4], gt[t, 5],
-                                     gt[t, 9], gt[t, 10])
-            if trusted:
-                g = g / CONFIRM_FRACTION
-            m0 = 0.0
-            m1 = 0.0
-            m2 = 0.0
-            for k in range(nb_ptr[j], nb_ptr[j + 1]):
-                s = nb_idx[k]
-                m0 = max(m0, q[s, 0])
-                m1 = max(m1, q[s, 1])
-                m2 = max(m2, q[s, 2])
-            b0 = d0 + m0 * g
-            b1 = d1 + m1 * g
-            b2 = d2 + m2 * g
-            if clamp and out[t, n, 0] <= b0 and out[t, n, 1] <= b1 and out[t, n, 2] <= b2:
-                continue  # within the lobe bound: the linear value is not needed
-            a0 = 0.0
-            a1 = 0.0
-            a2 = 0.0
-            for k in range(l_ptr[j], l_ptr[j + 1]):
-                s = l_idx[k]
-                w = l_dat[k]
-                a0 += w * x[s, 0]
-                a1 += w * x[s, 1]
-                a2 += w * x[s, 2]
-            u0 = max(b0, a0)
-            u1 = max(b1, a1)
-            u2 = max(b2, a2)
-            if clamp:
-                out[t, n, 0] = min(out[t, n, 0], u0)
-                out[t, n, 1] = min(out[t, n, 1], u1)
-                out[t, n, 2] = min(out[t, n, 2], u2)
-            else:
-                out[t, n, 0] = u0
-                out[t, n, 1] = u1
-                out[t, n, 2] = u2
-
-
 class ExtrapolationBound:
     """The bound U of the module docstring for one geometry and one linear map ``matrix`` (T, S).
 
     The ``model`` method applies it in its one pass over the targets (``_model._apply_fused``, from
-    ``bsel``, the neighbours and the map's rows ``m_*``); :meth:`clamp` and :meth:`values` are the
-    same bound as a separate step on finished outputs.
+    ``bsel``, the half-vector neighbours ``nb_*`` and the map's rows ``m_*``).
     """
 
     def __init__(self, slice_directions: ArrayLike, target_directions: ArrayLike, matrix, *,
@@ -225,8 +104,6 @@ class ExtrapolationBound:
         self.cone_deg = float(cone_deg)
         self.mask = extrapolated_targets(sd, td) if where == "extrapolated" else unmeasured_targets(sd, td)
         self.tsel = np.nonzero(self.mask)[0].astype(np.int64)
-        self.gs = direction_geometry(sd)
-        self.gt = direction_geometry(td)
         ptr, idx = half_vector_neighbours(sd, td[self.tsel], cone_deg=self.cone_deg)
         self.nb_ptr, self.nb_idx = ptr, idx
         full = matrix.tocsr()
@@ -236,30 +113,3 @@ class ExtrapolationBound:
         self.m_dat = full.data.astype(np.float64)
         self.bsel = np.full(len(td), -1, dtype=np.int64)
         self.bsel[self.tsel] = np.arange(len(self.tsel))
-        m = full[self.tsel]
-        self.l_ptr = m.indptr.astype(np.int64)
-        self.l_idx = m.indices.astype(np.int64)
-        self.l_dat = m.data.astype(np.float64)
-
-    def _run(self, params: NDArray, x: NDArray, model_s: NDArray, out: NDArray, clamp: bool) -> None:
-        s = x.shape[0]
-        xs = x.reshape(s, -1, 3)
-        ms = np.asarray(model_s, dtype=np.float32).reshape(s, -1, 3)
-        agree = np.sum(np.abs(xs - ms), axis=2) <= self.agreement * np.sum(np.maximum(xs, ms), axis=2) + 1e-3
-        _bound_all(np.ascontiguousarray(params, dtype=np.float64), xs, agree, self.gs, self.gt,
-                   self.tsel, self.nb_ptr, self.nb_idx, self.l_ptr, self.l_idx, self.l_dat,
-                   out.reshape(out.shape[0], -1, 3), clamp)
-
-    def clamp(self, params: NDArray, x: NDArray[np.float32], model_s: NDArray, out: NDArray[np.float32]) -> None:
-        """In place: out = min(out, U) at the extrapolated targets; x and the model at the samples
-        ``model_s`` (S, h, w, 3), out (T, h, w, 3)."""
-        self._run(params, x, model_s, out, True)
-
-    def values(self, params: NDArray, x: NDArray[np.float32], model_s: NDArray) -> NDArray[np.float32]:
-        """U (T, h, w, 3): the bound at the unmeasured (``where``) targets, +inf at the others."""
-        out = np.full((len(self.mask),) + x.shape[1:], np.inf, dtype=np.float32)
-        self._run(params, x, model_s, out, False)
-        return out
-
-
-flush_if_changed(__name__, ("btfscan.reconstruct._reflectance",))

@@ -37,38 +37,6 @@ from btfscan.reconstruct._registry import METHODS, LinearPrepared, Prepared, pre
 CLIP_LEVEL = 0.99
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
-def _csr_scale_add(indptr, indices, data, X, kappa_out, out):
-    """out[t] = kappa_out · out[t] + Σ_j data[j] · X[indices[j]] over CSR row t (float32, in place).
-
-    X (S, N), out (T, N), kappa_out (N,); parallel over target rows t.
-    """
-    T = out.shape[0]
-    N = out.shape[1]
-    for t in nb.prange(T):
-        row = out[t]
-        for n in range(N):
-            row[n] *= kappa_out[n]
-        for j in range(indptr[t], indptr[t + 1]):
-            a = np.float32(data[j])
-            xr = X[indices[j]]
-            for n in range(N):
-                row[n] += a * xr[n]
-
-
-def csr_scale_add(matrix, X: NDArray[np.float32], out: NDArray[np.float32], scale: NDArray | None = None) -> None:
-    """In place: out = scale · out + matrix @ X for a sparse (T, S) ``matrix``, X (S, N), out (T, N).
-
-    ``scale`` (N,) multiplies each column of ``out`` first (1 if None). Memory-bound and
-    parallel: far cheaper than a dense GEMM for the ~30 nonzeros per row of a linear method.
-    """
-    m = matrix.tocsr()
-    n = out.shape[1]
-    k = np.ones(n, dtype=np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32).reshape(n)
-    _csr_scale_add(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64),
-                   np.ascontiguousarray(X, dtype=np.float32), k, out)
-
-
 # --------------------------------------------------------------------------- fused apply
 # One pass per block of texels over every target: the model's value, the residual's linear map and
 # the extrapolation bound (docs/model.md, "Bounded extrapolation"), each output written once. The
@@ -431,33 +399,21 @@ class ModelPrepared(Prepared):
 
     def apply(self, block: Any) -> NDArray[np.float32]:
         x = self._check(block)
-        s, h, w, _ = x.shape
+        _, h, w, _ = x.shape
         params, _ = self.fit(x)
         if self.residual is None or isinstance(self.residual, LinearPrepared):
             return self._fused(x, params)
+        # a non-linear residual method (the bound needs a linear one): the steps one after another
         out = evaluate_model(self.target_directions, params).reshape(self.n_targets, h, w, 3)
-        if self.residual is not None:
-            m_s = evaluate_model(self.slice_directions, params).reshape(x.shape)
-            xf = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
-            kappa = None
-            if self.shrink == "r2":
-                # trust in the model per texel: out = κ·(model + L·residual) + (1 − κ)·L·samples
-                kappa = explained_variance(xf, m_s)
-                m_s *= kappa[None, :, :, None]
-            res = xf - m_s
-            o = out.reshape(self.n_targets, -1)
-            if isinstance(self.residual, LinearPrepared):
-                # out = κ·model + L·(samples − κ·model_at_samples), sparse and in place
-                scale = None if kappa is None else np.repeat(kappa.reshape(-1), 3)
-                csr_scale_add(self.residual.matrix, res.reshape(s, -1), o, scale)
-            else:
-                if kappa is not None:
-                    out *= kappa[None, :, :, None]
-                out += self.residual.apply(res)
-            np.maximum(out, 0.0, out=out)
-        if self.bound is not None:
-            self.bound.clamp(params, np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0),
-                             evaluate_model(self.slice_directions, params), out)
+        m_s = evaluate_model(self.slice_directions, params).reshape(x.shape)
+        xf = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+        if self.shrink == "r2":
+            # trust in the model per texel: out = κ·(model + L·residual) + (1 − κ)·L·samples
+            kappa = explained_variance(xf, m_s)
+            m_s *= kappa[None, :, :, None]
+            out *= kappa[None, :, :, None]
+        out += self.residual.apply(xf - m_s)
+        np.maximum(out, 0.0, out=out)
         return out  # finite by construction (sanitised inputs, bounded parameters)
 
     def extrapolation_bound(self, block: Any) -> NDArray[np.float32]:
