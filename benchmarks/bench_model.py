@@ -47,16 +47,18 @@ p = prepare("model", slice_directions=ds.directions, slice_index=ds.slice_index,
 p.apply(np.asarray(ds.images[:, :2, :2], dtype=np.float32))
 threading.Thread(target=poll, daemon=True).start()
 c0, t0 = proc.cpu_times(), time.perf_counter()
-fit_s = 0.0
+fit_s = fit_cpu = 0.0
 if mode == "array":
     x = np.asarray(ds.images[:], dtype=np.float32)
     n = x.shape[1]
     for r0 in range(0, n, 64):
         for c0_ in range(0, n, 64):
             blk = np.ascontiguousarray(x[:, r0:r0 + 64, c0_:c0_ + 64])
-            f0 = time.perf_counter()
+            f0, fc0 = time.perf_counter(), proc.cpu_times()
             p.fit(blk)
             fit_s += time.perf_counter() - f0
+            fc1 = proc.cpu_times()
+            fit_cpu += (fc1.user - fc0.user) + (fc1.system - fc0.system)
             y = p.apply(blk)
             del y
 else:
@@ -65,7 +67,8 @@ dt, c1 = time.perf_counter() - t0, proc.cpu_times()
 done.set()
 peak[0] = max(peak[0], proc.memory_info().rss)
 cpu = (c1.user - c0.user) + (c1.system - c0.system)
-print(json.dumps({"seconds": dt, "fit_seconds": fit_s, "cpu_seconds": cpu, "peak_rss_mb": peak[0] / 2**20}))
+print(json.dumps({"seconds": dt, "fit_seconds": fit_s, "fit_cpu_seconds": fit_cpu, "cpu_seconds": cpu,
+                  "parallelism": cpu / dt, "peak_rss_mb": peak[0] / 2**20}))
 """
 
 
@@ -153,7 +156,9 @@ def run(out_dir: pathlib.Path) -> dict:
     result["rows"] = [row(f"reconstruct --method model {SIZE}² fit + reconstruct in memory",
                           work=Measurement(arr["seconds"], arr["cpu_seconds"], arr["peak_rss_mb"],
                                            {"cpu_ms_per_texel": arr["cpu_ms_per_texel"],
-                                            "fit_seconds": round(arr["fit_seconds"], 3)}),
+                                            "fit_seconds": round(arr["fit_seconds"], 3),
+                                            "fit_cpu_seconds": round(arr["fit_cpu_seconds"], 3),
+                                            "parallelism": round(arr["parallelism"], 2)}),
                           goal_s=8.0, must_s=15.0,
                           note=f"no limit (per-texel arithmetic): {arr['cpu_ms_per_texel']:.3f} CPU-ms per texel")]
     import shutil

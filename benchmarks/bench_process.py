@@ -1,12 +1,17 @@
 """Benchmark of ``btfscan process``: a full-length capture (8 × 900 frames, 1280×720) processed,
 time per stage and peak memory, beside its limit measured in the same run: every frame of the
-same videos decoded once at full size (PyAV, two processes; ``benchmarks/limits.py``).
+same videos decoded once at full size (PyAV, two processes; ``benchmarks/limits.py``). The CPU
+time includes the register stage's worker processes; their peak memory (the larger worker's) is
+``peak_rss_workers_mb``, beside the main process's ``peak_rss_mb``.
 
 Two captures of fabric38 from the virtual gantry: M-JPEG in AVI (the paper's camera) and H.264 in
 MP4 (limited range, a key frame a second: what most cameras write). Each is made once under
 ``out_dir`` and reused. Targets: ≤ 45 s must, ≤ 3× the decode (≈ 25 s) goal, for both.
 ``BTFSCAN_BENCH_PROCESS_SECONDS`` (default 30) shortens the slices; ``BTFSCAN_BENCH_PROCESS_CODECS``
-(default ``mjpeg,h264``) picks the captures.
+(default ``mjpeg,h264``) picks the captures; ``BTFSCAN_BENCH_PROCESS_DECODE_PROFILE=1`` also times
+the inter-frame videos' decode without the RGB conversion, and without the decoder's threads.
+Each run records how often the most decoded frame was decoded (the scan, the later stages, and
+both together: 1 when every frame is decoded once).
 
 The small covering set of codecs, containers and ranges (hevc/mov/full, mjpeg/avi/limited,
 h264/mts/full, h264/mov/limited) is processed too at 4 s a slice, 480×270, and checked against the
@@ -53,14 +58,21 @@ CODE = (
     "    p = process_capture(cap, out, progress=False, overwrite=True, settings=s)\n"
     "wall = time.perf_counter() - t\n"
     "ds = open_imageset(p)\n"
-    "ru = resource.getrusage(resource.RUSAGE_SELF)\n"
-    "print(json.dumps({'wall_s': wall, 'cpu_s': ru.ru_utime + ru.ru_stime,\n"
+    "ru, rc = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "both = {}\n"
+    "for (n, k), d in dc.counts.items():\n"
+    "    if k in ('scan', 'full'):\n"
+    "        for f, v in d.items():\n"
+    "            both[n, f] = both.get((n, f), 0) + v\n"
+    "print(json.dumps({'wall_s': wall, 'cpu_s': ru.ru_utime + ru.ru_stime + rc.ru_utime + rc.ru_stime,\n"
+    "  'peak_rss_workers_mb': rc.ru_maxrss / 1024,\n"
     "  'stage_times_s': ds.provenance['stage_times_s'],\n"
     "  'peak_rss_mb': ru.ru_maxrss / 1024, 'images': ds.n_images, 'plane': ds.provenance['plane']['plane'],\n"
     "  'delta_e2000_mean': ds.provenance['delta_e2000_mean'],\n"
     "  'decodes': {k: dc.total(k) for k in ('scan', 'full', 'info')},\n"
     "  'most_decodes_of_a_frame': {k: max([max(d.values()) for (n, kk), d in dc.counts.items() if kk == k] or [0])\n"
-    "                              for k in ('scan', 'full')}}))\n"
+    "                              for k in ('scan', 'full')},\n"
+    "  'most_decodes_of_a_frame_in_the_run': max(both.values() or [0])}))\n"
 )
 
 
@@ -91,6 +103,12 @@ def run(out_dir: Path) -> dict:
         t_make = time.perf_counter() - t0
         videos = sorted((cap / "videos").iterdir())
         limit = decode_videos(videos, processes=2)  # the same videos decoded once, in this run
+        profile = {}
+        if codec != "mjpeg" and os.environ.get("BTFSCAN_BENCH_PROCESS_DECODE_PROFILE", "0") == "1":
+            # where the decode's time goes: the decoder alone, and without its frame threads
+            profile = {"decode_only_no_rgb": decode_videos(videos, processes=2, rgb=False).to_dict(),
+                       "decode_only_no_rgb_no_threads": decode_videos(videos, processes=2, rgb=False,
+                                                                      threads=False).to_dict()}
         res = _process(cap, out_dir / f"process-slices-{codec}.zarr")
         work = Measurement(res["wall_s"], res.get("cpu_s"), res["peak_rss_mb"])
         t = time.perf_counter()  # a second run: everything comes from the stage cache
@@ -99,7 +117,7 @@ def run(out_dir: Path) -> dict:
         res["cached_rerun_s"] = time.perf_counter() - t
         result["captures"][codec] = {"source": source, "make_s": t_make, "container": box,
                                      "decode_only": limit.to_dict(), "ratio_to_decode": work.seconds / limit.seconds,
-                                     **res}
+                                     **profile, **res}
         result["rows"].append(row(f"process, {len(videos)} × {seconds:g} s 720p, {codec}/{box}", work=work,
                                   limit=limit, limit_name="decode all frames once (PyAV, 2 processes)",
                                   goal_ratio=3.0, must_s=45.0 * seconds / 30.0))

@@ -192,27 +192,36 @@ def plain_write(nbytes: int, directory: str | os.PathLike, *, chunk_mb: int = 64
     return m
 
 
-def _decode_one(path: str) -> int:
+def _decode_one(args) -> tuple[int, float]:
     import av
 
+    path, rgb, threads = args
     n = 0
+    t0 = time.process_time()
     with av.open(path) as c:
         st = c.streams.video[0]
-        st.thread_type = "AUTO"
+        if threads:
+            st.thread_type = "AUTO"
         for frame in c.decode(st):
-            frame.to_ndarray(format="rgb24")
+            if rgb:
+                frame.to_ndarray(format="rgb24")
             n += 1
-    return n
+    return n, time.process_time() - t0
 
 
-def decode_videos(paths: Sequence[str | os.PathLike], *, processes: int = 2) -> Measurement:
-    """Decode every frame of ``paths`` once at full size to RGB (PyAV), ``processes`` videos at a time."""
+def decode_videos(paths: Sequence[str | os.PathLike], *, processes: int = 2, rgb: bool = True,
+                  threads: bool = True) -> Measurement:
+    """Decode every frame of ``paths`` once at full size (PyAV), ``processes`` videos at a time:
+    to RGB (``rgb``; else the decoder's own YCbCr frames only), with the decoder's frame threads
+    (``threads``, FFmpeg's ``thread_type = AUTO``) or one decoding thread per video. Its CPU
+    seconds are the workers' (decoder threads included)."""
     paths = [str(p) for p in paths]
     t0 = time.perf_counter()
     with PeakRSS() as mem, ProcessPoolExecutor(max_workers=processes) as pool:
-        frames = sum(pool.map(_decode_one, paths))
-    m = Measurement(time.perf_counter() - t0, None, mem.peak_mb, {"frames": frames, "videos": len(paths),
-                                                                 "processes": processes})
+        done = list(pool.map(_decode_one, [(p, rgb, threads) for p in paths]))
+    m = Measurement(time.perf_counter() - t0, sum(c for _, c in done), mem.peak_mb,
+                    {"frames": sum(n for n, _ in done), "videos": len(paths), "processes": processes,
+                     "rgb": rgb, "decoder_threads": threads})
     return m
 
 

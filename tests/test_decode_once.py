@@ -2,8 +2,8 @@
 inter-frame video (H.264, HEVC) keeps the frames the frame choice may take (GridCandidates),
 kept frames are never decoded again, one pass over many frames decodes each frame at most once;
 and a phone-like capture (H.264, a display rotation, a variable frame rate from dropped frames)
-goes through simulate -> process -> accuracy against the truth, its frames decoded once by the
-scan and (but for a few groups of pictures) once at full size after it.
+goes through simulate -> process -> accuracy against the truth, each of its frames decoded once
+in the whole run (by the scan, whose FrameStore the later stages read).
 """
 
 from __future__ import annotations
@@ -16,7 +16,10 @@ import numpy as np
 import pytest
 
 from btfscan.process import (
+    FrameStore,
     GridCandidates,
+    KeptFrames,
+    StoredFrame,
     count_decodes,
     decode_frames,
     iter_frames,
@@ -124,6 +127,70 @@ def test_one_pass_over_many_windows_decodes_each_frame_at_most_once(h264):
         np.testing.assert_array_equal(got[k], ref[i])
 
 
+def test_stored_frames_convert_as_the_decoded_frames_in_their_region(h264, tmp_path):
+    """A FrameStore filled by the scan gives, for every frame, the RGB of the decoded frame inside
+    its region (its edge repeated outside), from memory and from its file alike, and never decodes."""
+    info = video_info(h264)
+    region = (13, 7, 71, 50)  # odd corners: aligned outwards to the 2×2 chroma blocks
+    store = FrameStore(tmp_path, memory_bytes=20 * 64 * 96, region=region)
+    scan_video(h264, progress=False, store=store)
+    assert len(store) == N and store.memory_used <= 20 * 64 * 96 and store.disk_used > 0  # most in the file
+    assert list(tmp_path.iterdir()) == []  # an unnamed file: nothing left behind
+    want = [0, 5, 17, 18, 200, 359]
+    ref = decode_frames(h264, want, progress=False)
+    with count_decodes() as c:
+        got = decode_frames(h264, want, progress=False, scan=None, kept=store, info=info)
+    assert c.total() == 0
+    x0, y0, x1, y1 = 12, 6, 72, 50
+    np.testing.assert_array_equal(got[:, y0:y1, x0:x1], ref[:, y0:y1, x0:x1])
+    # outside it, its edge repeated
+    np.testing.assert_array_equal(got[:, :y0, x0:x1], np.broadcast_to(ref[:, y0:y0 + 1, x0:x1], got[:, :y0, x0:x1].shape))
+    np.testing.assert_array_equal(got[:, y0:y1, x1:], np.broadcast_to(ref[:, y0:y1, x1 - 1:x1], got[:, y0:y1, x1:].shape))
+    f = store[200]
+    assert isinstance(f, StoredFrame) and (f.x0, f.y0, f.Y.shape, f.U.shape) == (12, 6, (44, 60), (22, 30))
+    store.keep_only([5, 200])
+    assert sorted(store) == [5, 200] and 17 not in store
+    kept = KeptFrames({7: "whole frame"}, store)
+    assert 7 in kept and 5 in kept and 17 not in kept and kept[7] == "whole frame"
+    del kept[7]  # a whole frame dropped; the store's frames stay
+    assert 7 not in kept and 200 in kept
+    kept.clear()  # and closed with the slice
+    assert len(kept) == 0 and len(store) == 0
+
+
+@pytest.mark.parametrize("fmt,rng,matrix", [("yuv420p", "limited", "bt709"), ("yuv422p", "full", "bt601"),
+                                              ("yuv444p", "limited", "bt601")])
+def test_stored_samples_become_rgb_by_the_colour_matrix(fmt, rng, matrix):
+    """Every sample value through the range and matrix in float32, R = ys·(Y − y0) + r_v·cs·(V − 128),
+    rounded and clipped (numpy as the reference), and edges repeated around the region."""
+    from btfscan.process import VideoColour
+
+    sx, sy = {"yuv420p": (2, 2), "yuv422p": (2, 1), "yuv444p": (1, 1)}[fmt]
+    g = np.random.default_rng(1)
+    Y = g.integers(0, 256, (16, 24), dtype=np.uint8)
+    U, V = (g.integers(0, 256, (16 // sy, 24 // sx), dtype=np.uint8) for _ in range(2))
+    colour = VideoColour(rng, matrix)
+    y0, ys, cs, rv, gu, gv, bu = colour.coefficients()
+    yy = (Y.astype(np.float32) - y0) * ys
+    u, v = ((np.repeat(np.repeat(c, sy, 0), sx, 1).astype(np.float32) - np.float32(128)) * cs for c in (U, V))
+    half = np.float32(0.5)
+    ref = np.stack([yy + rv * v + half, yy - gu * u - gv * v + half, yy + bu * u + half], -1)
+    ref = np.clip(ref, 0, 255).astype(np.uint8)
+    got = StoredFrame(Y, U, V, 4, 2, 20, 30, fmt).rgb(colour)  # a 24×16 region of a 30×20 frame
+    assert got.shape == (20, 30, 3)
+    np.testing.assert_array_equal(got[2:18, 4:28], ref)
+    np.testing.assert_array_equal(got[0], got[2]) and np.testing.assert_array_equal(got[:, 29], got[:, 27])
+
+
+def test_a_store_over_its_disk_share_keeps_what_fits(h264, tmp_path):
+    one = 64 * 96 * 3 // 2
+    store = FrameStore(tmp_path, memory_bytes=2 * one, disk_bytes=3 * one)
+    scan_video(h264, progress=False, store=store)
+    assert len(store) == 5 and store.skipped == N - 5 and store.disk_used == 3 * one
+    assert sorted(store) == [0, 1, 2, 3, 4]  # the first frames; a stage decodes the others
+    store.close()
+
+
 def test_plane_frame_picks_spread_over_the_grid():
     roles = ["bright", "bright", "specular", *["grid"] * 24]
     picks = plane_frame_picks(roles, 4)
@@ -133,7 +200,7 @@ def test_plane_frame_picks_spread_over_the_grid():
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("phone-capture")
-def test_phone_capture_is_processed_within_the_targets_decoding_each_frame_once_a_pass(tmp_path):
+def test_phone_capture_is_processed_within_the_targets_decoding_each_frame_once(tmp_path):
     """H.264/MP4 stored on its side with a 90° display matrix, 10 % of the frames dropped (the
     others keep their capture times: a variable frame rate): processed against the truth."""
     from btfscan.process import ProcessSettings, process_capture
@@ -152,18 +219,40 @@ def test_phone_capture_is_processed_within_the_targets_decoding_each_frame_once_
                                                                                 plane_fit_size=48),
                               progress=False, workers=1)
     scans = {name: per for (name, kind), per in c.counts.items() if kind == "scan"}
-    full = {name: per for (name, kind), per in c.counts.items() if kind == "full"}
     assert len(scans) == 8 and all(set(per.values()) == {1} for per in scans.values())  # one scan pass
-    # at full size after the scan, one pass: each frame once, but for the group of pictures of a
-    # frame the choice takes that the scan did not keep (the frames fall between its windows:
-    # here at most a few a video), decoded by the frame choice and again by the register stage
-    n = sum(len(per) for per in scans.values())
-    assert max(max(per.values()) for per in full.values()) <= 2
-    assert sum(sum(per.values()) for per in full.values()) <= 1.15 * n
-    assert sum(max(per.values()) == 1 for per in full.values()) >= 4  # most videos: each frame once
+    # and nothing after it: the choice, the plane fit and the register stage read the frames the
+    # scan stored (rotated, dropped frames and all)
+    assert c.total("full") == 0
     scan = scan_video(video, progress=False)
     assert scan.variable and variable_rate(scan.times) and scan.n_frames < 60  # frames were dropped
     r = process_accuracy(cap, out)
     assert r["images"] == 240
     assert r["theta_v_rms_deg"] < 0.5 and r["phi_v_rms_deg"] < 0.5 and r["corner_rms_px"] < 0.5
     assert r["exposure_residual_pct"] < 2.0 and r["delta_e2000_mean"] < 2.0 and r["height_error_mm"] < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("tiny-h264-mp4-limited-bright")
+def test_a_small_h264_capture_is_processed_decoding_each_frame_once(tiny_capture, tmp_path):
+    """The whole of ``process_capture`` on a small H.264 capture: each frame decoded once (by the
+    scan; the frame choice, the plane fit and the register stage read the scan's FrameStore),
+    the same slice set as the session's run of it, nothing left in the work folder but the cache."""
+    from btfscan.io import open_imageset
+    from btfscan.process import ProcessSettings, process_capture
+
+    cap, ref = tiny_capture("h264", "mp4", "limited", exposure_compensation_ev=0.5)
+    with count_decodes() as c:
+        out = process_capture(cap, tmp_path / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4,
+                                                                                plane_fit_size=48),
+                              progress=False, workers=2)
+    passes = {}
+    for (name, kind), per in c.counts.items():
+        if kind != "info":  # the first frame's display rotation, read from the container's header pass
+            for k, v in per.items():
+                passes[name, k] = passes.get((name, k), 0) + v
+    assert len({n for n, _ in passes}) == 8 and set(passes.values()) == {1} and c.total("full") == 0
+    a, b = open_imageset(out), open_imageset(ref)
+    np.testing.assert_array_equal(a.images[:], b.images[:])
+    np.testing.assert_array_equal(a.directions, b.directions)
+    work = tmp_path / "s.zarr.work"
+    assert all((p / "done").exists() for p in work.iterdir())  # stage results only: the stores are gone

@@ -294,8 +294,13 @@ def test_end_to_end_gap_against_the_rigs_own_sparse_path(processed_capture, tmp_
                          pixel_pitch_mm=ds.pixel_pitch_mm, dtype="float32") as w:
         w.write(0, ideal)
         w.add_array("frame_index", np.asarray(zarr.open_group(str(ds.path), mode="r")["frame_index"][...]))
-    i = end_to_end(cap, tmp_path / "ideal.zarr", tmp_path / "e2e")
+    i = end_to_end(cap, tmp_path / "ideal.zarr", tmp_path / "e2e", methods=("isotropic",))
     assert abs(i["psnr_gap_rig_db"]) < 0.05, i
     assert i["psnr_gap_db"] == pytest.approx(i["psnr_rig_loss_db"] + i["psnr_gap_rig_db"])
     assert i["image_rel_rms_rig"] < 0.01
+    # a further method scores the same three inputs: its own sparse paths, and the ideal loses nothing there
+    assert set(i["by_method"]) == {"additive", "isotropic"}
+    assert all(i["by_method"]["additive"][k] == i[k] for k in ("psnr_process_db", "psnr_sparse_rig_db", "psnr_gap_db"))
+    iso = i["by_method"]["isotropic"]
+    assert abs(iso["psnr_gap_rig_db"]) < 0.05 and iso["psnr_sparse_db"] != i["psnr_sparse_db"], iso
     # (the processed slice set itself scores below its ideal: tests/test_process_accuracy.py)

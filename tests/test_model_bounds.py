@@ -69,6 +69,30 @@ def test_outputs_never_negative_nan_or_above_the_bound():
     assert np.any(out[EXTRAP] < free[EXTRAP] - 1e-3)
 
 
+def test_bounded_output_is_the_free_output_held_to_the_bound():
+    # the one pass (model, residual and bound together, targets visited by half-vector neighbourhood)
+    # against the two quantities computed on their own: out = min(unbounded output, U)
+    texels = population(3, seed=7, kinds=("facet", "glint", "midpeak", "ggx", "lambert"))
+    x = (_samples(texels) * np.random.default_rng(1).uniform(0.95, 1.05, (len(DIRS), 1, len(texels), 3))).astype(np.float32)
+    p = _prepared(bound=True)
+    out = p.apply(x)
+    u = p.extrapolation_bound(x)
+    free = _prepared(bound=False).apply(x)
+    np.testing.assert_allclose(out, np.minimum(free, u), rtol=1e-6, atol=1e-7)
+    assert np.any(out < free - 1e-3)  # the bound acts on these texels
+
+
+def test_texels_are_independent_of_their_block():
+    # 140 texels: blocks of the kernel plus a tail; each texel's outputs are those it has alone
+    texels = population(20, seed=4, kinds=("facet", "glint", "ggx", "retro", "fibre", "ward", "midpeak"))
+    x = (_samples(texels) * np.random.default_rng(2).uniform(0.95, 1.05, (len(DIRS), 1, len(texels), 3))).astype(np.float32)
+    assert x.shape[2] == 140
+    p = _prepared(bound=True)
+    out = p.apply(x)
+    for i in (0, 63, 127, 128, 139):
+        np.testing.assert_allclose(p.apply(x[:, :, i:i + 1]), out[:, :, i:i + 1], rtol=1e-6, atol=1e-7)
+
+
 def test_bound_holds_with_noise_clipping_and_cosine():
     texels = _provoking()
     rng = np.random.default_rng(1)

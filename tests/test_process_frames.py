@@ -111,6 +111,26 @@ def test_rotation_fit_and_nominal():
     assert r.frame_of(348.0, n_frames=900) == pytest.approx(30.0)
 
 
+def test_start_azimuth_taken_by_bright_frames_wraps_to_the_turns_end(video):
+    """The first frames are the bright frame and its specular neighbours and the next two are dark: the
+    grid frame for the start azimuth comes from the end of the turn, the same azimuth (6° early)."""
+    import dataclasses
+
+    path, *_ = video
+    scan = scan_video(path, roi=(0.0, 0.1, 1.0, 1.0), progress=False)
+    b = scan.brightness.copy()
+    b[1], b[3], b[4] = 10 * b.max(), 0.0, 0.0
+    scan = dataclasses.replace(scan, brightness=b)
+    rot = RotationModel(0.0, 6.0)  # 60 frames per turn
+    sel = select_frames(scan, rot, step_deg=30.0, window=1, n_bright=1, specular_offset_deg=6.0)
+    roles = np.array(sel.role)
+    assert sel.frames[roles == "bright"].tolist() == [1]
+    assert sorted(sel.frames[roles == "specular"].tolist()) == [0, 2]
+    grid = dict(zip(sel.target_azimuth[roles == "grid"].tolist(), sel.frames[roles == "grid"].tolist()))
+    assert grid[0.0] == N - 1  # 354°, the nearest free usable frame to 0° around the circle
+    assert len(set(sel.frames.tolist())) == len(sel.frames) and not {3, 4} & set(sel.frames.tolist())
+
+
 def test_dark_frames_are_skipped_or_reported(tmp_path):
     frames = [_frame(k, blur=0, gain=0.5) for k in range(30)]
     for k in range(6, 19):

@@ -17,6 +17,7 @@ The evaluator is multilinear in (θi, φi, θv, φv), with azimuth wrap-around a
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -77,6 +78,10 @@ class UtiaBrdf:
         b0, fb = phi_idx(pi)
         c0, fc = theta_idx(tv)
         d0, fd = phi_idx(pv)
+        if a0.size >= 64:  # the same sums, one pass over the points (compiled, without the GIL)
+            out = np.empty((a0.size, 3))
+            _multilinear_kernel()(self._t, a0, fa, b0, fb, c0, fc, d0, fd, out)
+            return out.reshape(shape + (3,))
         out = np.zeros((a0.size, 3))
         for da in (0, 1):
             wa = fa if da else 1 - fa
@@ -98,6 +103,36 @@ class UtiaBrdf:
         """What the material reads in the value convention of ``docs/conventions.md``: π·f·cos θi (unit irradiance at normal incidence)."""
         f = self.evaluate(theta_i, phi_i, theta_v, phi_v)
         return np.pi * f * np.cos(np.radians(np.asarray(theta_i, dtype=np.float64)))[..., None]
+
+
+@functools.cache
+def _multilinear_kernel():
+    """The compiled gather of :meth:`UtiaBrdf.evaluate`: for each point, the 16 corners' values
+    weighted and summed in the order the array version sums them (the same float64 results)."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def kernel(t, a0, fa, b0, fb, c0, fc, d0, fd, out):  # pragma: no cover - compiled
+        for k in range(a0.size):
+            o0 = o1 = o2 = 0.0
+            for da in range(2):
+                wa = fa[k] if da else 1.0 - fa[k]
+                ia = (a0[k] + da) * N_PHI
+                for db in range(2):
+                    wab = wa * (fb[k] if db else 1.0 - fb[k])
+                    iab = (ia + (b0[k] + db) % N_PHI) * N_THETA
+                    for dc in range(2):
+                        wabc = wab * (fc[k] if dc else 1.0 - fc[k])
+                        iabc = (iab + c0[k] + dc) * N_PHI
+                        for dd in range(2):
+                            w = wabc * (fd[k] if dd else 1.0 - fd[k])
+                            j = iabc + (d0[k] + dd) % N_PHI
+                            o0 += w * t[j, 0]
+                            o1 += w * t[j, 1]
+                            o2 += w * t[j, 2]
+            out[k, 0], out[k, 1], out[k, 2] = o0, o1, o2
+
+    return kernel
 
 
 def write_utia_brdf(brdf: UtiaBrdf | ArrayLike, path: str | os.PathLike) -> Path:

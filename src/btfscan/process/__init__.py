@@ -7,7 +7,10 @@ Stages, each a pure function usable on its own:
   the videos cameras write (H.264, HEVC, M-JPEG; colour range and matrix, rotation, timestamps):
   :func:`video_info`, :func:`iter_frames`, :func:`range_warnings`, :class:`VideoColour`; each
   frame decoded once: :class:`GridCandidates` (frames an inter-frame video's scan keeps),
+  :class:`FrameStore` (every frame's region around the board, as decoded; :class:`StoredFrame`,
+  :class:`KeptFrames`),
   :func:`plane_frame_picks`, :func:`count_decodes` (how often each frame was decoded)
+  and :class:`FramePixels` (a decoded frame converted to RGB only where it is read)
 - calibration: :func:`calibrate_camera`, :class:`Undistorter`
 - registration: :func:`detect_border`, :func:`solve_pose`, :func:`projection_map`,
   :func:`fit_sample_plane` (PCA-compression criterion)
@@ -43,7 +46,9 @@ from btfscan.process._frames import (
     DecodeCounts,
     FrameScan,
     FrameSelection,
+    FrameStore,
     GridCandidates,
+    KeptFrames,
     RotationModel,
     VideoInfo,
     count_decodes,
@@ -61,7 +66,8 @@ from btfscan.process._frames import (
     video_info,
     window_weights,
 )
-from btfscan.process._video import VideoColour, frame_rgb, resolve_colour
+from btfscan.process._video import StoredFrame, VideoColour, frame_rgb, resolve_colour
+from btfscan.process._pixels import FramePixels
 from btfscan.process._photometric import (
     black_ring_points,
     block_log_means,
@@ -108,6 +114,7 @@ __all__ = [
     "linearize", "nominal_rotation", "pca_residual", "process_capture", "projection_map", "resample_azimuth",
     "sample_frame_rotation", "scan_video", "select_frames", "solve_pose", "texel_grid_mm", "video_info",
     "view_angles", "warp", "window_weights",
-    "VideoColour", "frame_rgb", "iter_frames", "range_warnings", "resolve_colour", "variable_rate",
+    "FramePixels", "VideoColour", "frame_rgb", "iter_frames", "range_warnings", "resolve_colour", "variable_rate",
     "outlier_frames", "DecodeCounts", "GridCandidates", "count_decodes", "plane_frame_picks",
+    "FrameStore", "KeptFrames", "StoredFrame",
 ]

@@ -103,6 +103,7 @@ class Undistorter:
         self.map1, self.map2 = cv2.initUndistortRectifyMap(
             camera.K, camera.dist, None, camera.K, (camera.width, camera.height), cv2.CV_16SC2
         )
+        self._monotone: bool | None = None
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         if image.shape[1] != self.camera.width or image.shape[0] != self.camera.height:
@@ -116,3 +117,25 @@ class Undistorter:
         """The undistorted frame's pixels [y0:y1, x0:x1] only (``__call__(image)[y0:y1, x0:x1]``)."""
         return cv2.remap(image, self.map1[y0:y1, x0:x1], self.map2[y0:y1, x0:x1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
+
+    def region_from(self, read, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """:meth:`region` of a frame of which only the pixels it reads are made: ``read(sx0, sy0,
+        sx1, sy1)`` returns the distorted frame's box [sy0:sy1, sx0:sx1] (the same values)."""
+        m1 = self.map1[y0:y1, x0:x1]
+        if self._monotone is None:  # source x grows along rows, y down columns: a sane lens
+            mx, my = self.map1[..., 0].astype(np.int32), self.map1[..., 1].astype(np.int32)
+            self._monotone = bool(np.all(np.diff(mx, axis=1) >= 0) and np.all(np.diff(my, axis=0) >= 0))
+        if self._monotone and m1.size:  # the extremes are on the box's edges
+            lo = (int(m1[:, 0, 0].min()), int(m1[0, :, 1].min()))
+            hi = (int(m1[:, -1, 0].max()), int(m1[-1, :, 1].max()))
+        else:
+            lo, hi = (int(m1[..., 0].min()), int(m1[..., 1].min())), (int(m1[..., 0].max()), int(m1[..., 1].max()))
+        # the bilinear taps (and, at the frame's edge, the pixels the border repeats)
+        sx0, sy0 = max(0, int(lo[0])), max(0, int(lo[1]))
+        sx1 = max(min(self.camera.width, int(hi[0]) + 2), sx0 + 1)
+        sy1 = max(min(self.camera.height, int(hi[1]) + 2), sy0 + 1)
+        sx0, sy0 = min(sx0, sx1 - 1), min(sy0, sy1 - 1)
+        src = read(sx0, sy0, sx1, sy1)
+        h, w = m1.shape[:2]
+        shifted = (m1.reshape(h, 2 * w) - np.tile(np.array([sx0, sy0], np.int16), w)).reshape(h, w, 2)  # rows at once
+        return cv2.remap(src, shifted, self.map2[y0:y1, x0:x1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

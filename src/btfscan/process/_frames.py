@@ -6,7 +6,9 @@ model maps frame index to camera azimuth; per slice 30 frames are chosen: 24 at 
 each the sharpest within ±4 frames, the two brightest frames of the sequence and, 1° on each
 side of them, four frames around the specular reflections. Only the chosen frames are then
 decoded at full resolution (for intra-only codecs such as M-JPEG the other packets are not
-decoded at all; for H.264/HEVC the decoder starts at the key frame before each wanted run).
+decoded at all). H.264/HEVC frames are decoded once, by the scan, which keeps every frame's
+region around the board (:class:`FrameStore`) for the later stages; where a frame was not kept
+the decoder starts at the key frame before each wanted run.
 Frames are read as cameras write them (``btfscan.process._video``: colour range and matrix,
 display rotation, timestamps; ``docs/capture-format.md``); where the frame rate varies the
 rotation model runs on each frame's time (:attr:`FrameScan.positions`), not its index.
@@ -25,7 +27,15 @@ from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from btfscan._errors import BtfscanError
-from btfscan.process._video import VideoColour, frame_luma, frame_rgb, open_video, resolve_colour, rotate
+from btfscan.process._video import (
+    StoredFrame,
+    VideoColour,
+    frame_luma,
+    frame_rgb,
+    open_video,
+    resolve_colour,
+    rotate,
+)
 
 
 class DecodeCounts:
@@ -247,6 +257,7 @@ def scan_video(
     label: str | None = None,
     info: VideoInfo | None = None,
     candidates: GridCandidates | None = None,
+    store: FrameStore | None = None,
 ) -> FrameScan:
     """Decode every frame at reduced size and measure brightness, sharpness and saturation.
 
@@ -257,7 +268,8 @@ def scan_video(
     naming the first frame that could not be read. ``info``: the video's :func:`video_info`
     (read here if not given). ``candidates``: for inter-frame codecs, whose every frame this pass
     decodes at full size, the :class:`GridCandidates` that keep the frames the frame choice may
-    take (so that they are not decoded twice).
+    take (so that they are not decoded twice); ``store``: a :class:`FrameStore` that keeps
+    every frame (an inter-frame video's, decoded at full size here) for the later stages.
     """
     info = info or video_info(path)
     colour = info.colour
@@ -308,8 +320,12 @@ def scan_video(
             if damaged is not None:  # the lenient decoder's frame carries no timing: the packet's
                 times[-1] = float(damaged.pts * st.time_base) if damaged.pts is not None and st.time_base else np.nan
                 pts[-1], keys[-1] = (-1 if damaged.pts is None else int(damaged.pts)), True
-            elif candidates is not None and not decoder_reduces:
-                candidates.offer(len(bright) - 1, frame, bright[-1], sharp[-1], sat[-1], time=times[-1] - times[0])
+            elif not decoder_reduces:
+                if candidates is not None:
+                    candidates.offer(len(bright) - 1, frame, bright[-1], sharp[-1], sat[-1],
+                                     time=times[-1] - times[0])
+                if store is not None:
+                    store.add(len(bright) - 1, frame)
             bar.update(1)
     except BtfscanError:
         raise
@@ -523,6 +539,178 @@ class GridCandidates:
             self.frames.pop(k, None)
 
 
+class FrameStore(Mapping):
+    """Every frame of an inter-frame video as its scan decoded it, for the later stages, so that
+    no frame is decoded twice (``docs/processing.md``, "Decoding"): a mapping frame index ->
+    :class:`~btfscan.process._video.StoredFrame`, the decoder's YCbCr 4:2:0 samples (1.5 bytes a
+    pixel; converted to RGB only when a stage reads the frame) of the ``region`` (x0, y0, x1, y1 in
+    the coded frame: the board and all around it that any stage reads; the whole frame while
+    None). The first ``memory_bytes`` stay in memory, the rest go to an unnamed file in
+    ``directory`` (the stage cache's folder; gone when the store is closed or the process ends),
+    up to ``disk_bytes``: a frame beyond that is not kept (a stage that reads it decodes it).
+
+    ``locate(frame, index)``: called on the first frames until it returns a region (at most
+    ``locate_tries`` frames, one in ``locate_every``), e.g. the projection of the board found in
+    the frame; frames before that are kept whole.
+
+    >>> import av
+    >>> fr = av.VideoFrame.from_ndarray(np.full((4, 6, 3), 90, np.uint8), format="rgb24").reformat(format="yuv420p")
+    >>> st = FrameStore(memory_bytes=0, region=(1, 1, 5, 3))
+    >>> st.add(3, fr)
+    True
+    >>> f = st[3]; (f.x0, f.y0, f.Y.shape), 3 in st, 4 in st
+    ((0, 0, (4, 6)), True, False)
+    >>> st.close()
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None, *, memory_bytes: int = 64 * 2**20,
+                 disk_bytes: int | None = None, region: tuple[int, int, int, int] | None = None, locate=None,
+                 locate_tries: int = 6, locate_every: int = 5):
+        import threading
+
+        self.directory = None if directory is None else Path(directory)
+        self.memory_bytes, self.disk_bytes = int(memory_bytes), disk_bytes
+        self.region, self.locate = region, locate
+        self._tries, self._every = int(locate_tries), max(1, int(locate_every))
+        self._mem: dict[int, StoredFrame] = {}
+        self._disk: dict[int, tuple] = {}
+        self._file = None
+        self._buf: NDArray[np.uint8] | None = None
+        self._end = 0  # bytes written to the file
+        self.memory_used = 0
+        self.skipped = 0  # frames not kept (over disk_bytes, or a pixel format it cannot hold)
+        self._lock = threading.Lock()
+
+    def add(self, k: int, frame) -> bool:
+        """Keep decoded frame ``k`` (a PyAV frame); whether it was kept."""
+        if self.region is None and self.locate is not None and self._tries > 0 and int(k) % self._every == 0:
+            self._tries -= 1
+            try:
+                self.region = self.locate(frame, int(k))
+            except Exception:  # a locator that fails keeps whole frames; never the scan's error
+                self.region = None
+            if self.region is not None or self._tries == 0:
+                self.locate = None
+        v = StoredFrame.views(frame, self.region)
+        if v is None:
+            self.skipped += 1
+            return False
+        Y, U, V, x0, y0, h, w, name = v
+        ny, nc = Y.size, U.size
+        n = ny + 2 * nc
+        with self._lock:
+            if self.memory_used + n <= self.memory_bytes or self.directory is None and self.disk_bytes is None:
+                self._mem[int(k)] = StoredFrame(np.array(Y), np.array(U), np.array(V), x0, y0, h, w, name)
+                self.memory_used += n
+                return True
+            if self.directory is None or (self.disk_bytes is not None and self._end + n > self.disk_bytes):
+                self.skipped += 1
+                return False
+            if self._file is None:
+                import tempfile
+
+                self.directory.mkdir(parents=True, exist_ok=True)
+                self._file = tempfile.TemporaryFile(dir=self.directory, prefix="frames-")
+            if self._buf is None or self._buf.size < n:
+                self._buf = np.empty(n, np.uint8)
+            b = self._buf  # the planes copied once, side by side, then written
+            b[:ny].reshape(Y.shape)[...] = Y
+            b[ny:ny + nc].reshape(U.shape)[...] = U
+            b[ny + nc:n].reshape(V.shape)[...] = V
+            os.pwrite(self._file.fileno(), memoryview(b)[:n], self._end)
+            self._disk[int(k)] = (self._end, Y.shape, U.shape, x0, y0, h, w, name)
+            self._end += n
+        return True
+
+    @property
+    def disk_used(self) -> int:
+        """Bytes written to the store's file."""
+        return self._end
+
+    def __getitem__(self, k: int) -> StoredFrame:
+        k = int(k)
+        with self._lock:
+            if k in self._mem:
+                return self._mem[k]
+            if k not in self._disk or self._file is None:
+                raise KeyError(k)
+            off, ys, cs, x0, y0, h, w, name = self._disk[k]
+            ny, nc = ys[0] * ys[1], cs[0] * cs[1]
+            buf = np.frombuffer(os.pread(self._file.fileno(), ny + 2 * nc, off), np.uint8)
+        return StoredFrame(buf[:ny].reshape(ys), buf[ny:ny + nc].reshape(cs), buf[ny + nc:].reshape(cs), x0, y0,
+                           h, w, name)
+
+    def __contains__(self, k) -> bool:
+        return int(k) in self._mem or int(k) in self._disk
+
+    def __iter__(self):
+        return iter(sorted([*self._mem, *self._disk]))
+
+    def __len__(self) -> int:
+        return len(self._mem) + len(self._disk)
+
+    def keep_only(self, frames) -> None:
+        """Forget every frame not in ``frames`` (memory freed; the file keeps its size until closed)."""
+        keep = {int(k) for k in frames}
+        with self._lock:
+            for k in [k for k in self._mem if k not in keep]:
+                self.memory_used -= self._mem.pop(k).nbytes
+            for k in [k for k in self._disk if k not in keep]:
+                del self._disk[k]
+
+    def close(self) -> None:
+        """Forget every frame and delete the file."""
+        with self._lock:
+            self._mem.clear()
+            self._disk.clear()
+            self.memory_used = 0
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+
+class KeptFrames(MutableMapping):
+    """The decoded frames a slice keeps for its later stages: whole PyAV frames (``full``, by
+    index; the frame choice's and the plane fit's) in front of a :class:`FrameStore` (or None)
+    of every frame. Deleting a frame drops its whole frame only (the store still holds its
+    region and keeps giving it); :meth:`clear` closes the store too."""
+
+    def __init__(self, full: dict | None = None, store: FrameStore | None = None):
+        self.full = dict(full or {})
+        self.store = store
+
+    def __getitem__(self, k):
+        k = int(k)
+        if k in self.full:
+            return self.full[k]
+        if self.store is not None:
+            return self.store[k]
+        raise KeyError(k)
+
+    def __contains__(self, k) -> bool:
+        return int(k) in self.full or (self.store is not None and int(k) in self.store)
+
+    def __setitem__(self, k, v) -> None:
+        self.full[int(k)] = v
+
+    def __delitem__(self, k) -> None:
+        if int(k) not in self:
+            raise KeyError(k)
+        self.full.pop(int(k), None)
+
+    def __iter__(self):
+        return iter(sorted(set(self.full) | (set(self.store) if self.store is not None else set())))
+
+    def __len__(self) -> int:
+        return len(set(self.full) | (set(self.store) if self.store is not None else set()))
+
+    def clear(self) -> None:
+        self.full.clear()
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+
+
 def plane_frame_picks(roles: list[str], n: int) -> list[int]:
     """Positions in a slice's frame choice (its ``roles``) of the ``n`` grid frames the sample
     plane fit reads (``ProcessSettings.plane_frames_per_slice``), spread over the turn.
@@ -709,14 +897,27 @@ def select_frames(
         centre = scan.frame_near(rotation.frame_of(grid_phi, n_frames=n))
     else:
         centre = np.rint(rotation.frame_of(grid_phi, n_frames=n)).astype(np.int64)
+
+    def free(ks) -> list[int]:
+        return [k for k in ks if 0 <= k < n and ok[k] and k not in taken]
+
     for phi, c in zip(grid_phi, centre):
         c = int(min(c, n - 1))
         lo, hi = max(0, c - window), min(n, c + window + 1)
-        cand = [k for k in range(lo, hi) if ok[k] and k not in taken]
+        # the video covers a full turn: the same azimuth one turn later (or earlier) is as good,
+        # e.g. at the start azimuth when the first frames are the bright and specular ones
+        twins = [c]
+        for s in (1, -1):
+            q = float(scan.position(c)) + s * turn
+            if -window <= q <= n - 1 + window:
+                twins.append(int(scan.frame_near(q)) if scan.variable else int(round(q)))
+        cand: list[int] = []
+        for t in twins:
+            cand = cand or free(range(t - window, t + window + 1))
         reach = window
         while not cand and reach < 2 * window + 2:  # widen to the nearest free neighbours
             reach += 1
-            cand = [k for k in (c - reach, c + reach) if 0 <= k < n and ok[k] and k not in taken]
+            cand = free(k for t in twins for k in (t - reach, t + reach))
         if not cand:
             bad = [k for k in range(lo, hi) if not ok[k]]
             why = (
@@ -810,7 +1011,7 @@ def window_weights(offset: ArrayLike, half_width: float) -> NDArray[np.float64]:
 def iter_frames(
     path: str | os.PathLike, frames: ArrayLike, *, progress: bool = True, label: str | None = None,
     info: VideoInfo | None = None, scan: FrameScan | None = None, kept: Mapping[int, object] | None = None,
-    retain: MutableMapping[int, object] | None = None,
+    retain: MutableMapping[int, object] | None = None, convert: bool = True,
 ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
     """Yield ``(index, uint8 (H, W, 3) RGB)`` for the given frame indices at full resolution, in
     file order, one frame in memory at a time: upright (the display rotation applied) and in
@@ -823,6 +1024,8 @@ def iter_frames(
     ``kept``: decoded frames (PyAV frames by index) an earlier pass kept, e.g. the scan's
     candidates (:class:`GridCandidates`): those are converted, not decoded again. ``retain``:
     each wanted frame decoded here is also stored in it (by index), for a later stage.
+    ``convert`` False: yield the decoded frames themselves (a PyAV frame or a kept frame), for a
+    caller that converts only the pixels it reads (:func:`frame_rgb` converts the whole frame).
     Raises :class:`BtfscanError` naming the frames that could not be read."""
     want = sorted(set(int(k) for k in np.asarray(frames, dtype=np.int64).ravel()))
     if not want:
@@ -852,7 +1055,7 @@ def iter_frames(
                 source = _sequential_frames(container, st, todo, path)
         for idx, fr in _merged(have, kept, source, retain):
             try:
-                arr = frame_rgb(fr, colour, rotation=rotation)
+                arr = frame_rgb(fr, colour, rotation=rotation) if convert else fr
             except Exception as exc:
                 raise BtfscanError(f"{path}: frame {idx} unreadable ({type(exc).__name__}: {exc})") from None
             seen.add(idx)

@@ -23,6 +23,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
+from dataclasses import fields
 from functools import partial
 from pathlib import Path
 
@@ -71,10 +72,13 @@ class _Timer:
 
 
 def _per_slice(fn, items: list, *, workers: int, desc: str, progress: bool, timer: _Timer,
-               stage: str | None = None) -> list:
+               stage: str | None = None, processes: bool = False) -> list:
     """``fn(item, inner_progress)`` -> (result, times or None) for every slice; the results in
     order. ``workers`` > 1 runs slices on a thread pool (PyAV decoding, OpenCV and most of numpy
-    release the GIL), with one bar over the slices.
+    release the GIL), with one bar over the slices; with ``processes`` (where the system forks),
+    on as many forked worker processes instead, which inherit ``fn`` and the items (nothing is
+    pickled but the results: numpy glue between the compiled calls holds the GIL, and a thread
+    pool of the register stage spends much of its time waiting for it).
 
     A result's ``times`` (stage -> seconds of that slice) are summed into ``timer`` as wall
     time: split between the stages in proportion to their summed per-slice times when slices ran
@@ -93,7 +97,8 @@ def _per_slice(fn, items: list, *, workers: int, desc: str, progress: bool, time
         if n > 1:
             cv2.setNumThreads(1)
         with threadpool_limits(limits=1, user_api="blas"):
-            out = _run_slices(fn, items, n, desc, progress)
+            out = (_run_forked(fn, items, n, desc, progress) if processes and n > 1 and _can_fork()
+                   else _run_slices(fn, items, n, desc, progress))
     finally:
         cv2.setNumThreads(cv_threads)
     wall = time.perf_counter() - t0
@@ -125,6 +130,69 @@ def _run_slices(fn, items: list, workers: int, desc: str, progress: bool) -> lis
     if failed:
         raise failed[0].exception()  # the first failing slice in slice order
     return [f.result() for f in futures]
+
+
+def _can_fork() -> bool:
+    import multiprocessing
+
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+#: (fn, items) of the slices the forked workers run (set before they fork: they inherit it)
+_FORKED: tuple | None = None
+
+
+def _forked_slice(i: int):
+    """In a forked worker: slice ``i`` of :data:`_FORKED` and the frames its decoder returned
+    while a :func:`~btfscan.process.count_decodes` of the parent was active (the parent adds
+    them to its own)."""
+    import threading
+
+    from btfscan.process import _frames
+
+    counters = list(_frames._COUNTERS)
+    for c in counters:  # this worker's own counts (and a lock no parent thread holds)
+        c.counts, c._lock = {}, threading.Lock()
+    fn, items = _FORKED
+    return fn(items[i], False), [c.counts for c in counters]
+
+
+def _run_forked(fn, items: list, workers: int, desc: str, progress: bool) -> list:
+    """:func:`_run_slices` on ``workers`` forked processes; ``fn``'s result must pickle."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from btfscan.process import _frames
+
+    global _FORKED
+    bar = dict(desc=desc, disable=None if progress else True)
+    counters = list(_frames._COUNTERS)
+    _FORKED = (fn, items)
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            futures = [pool.submit(_forked_slice, i) for i in range(len(items))]
+            for f in tqdm(as_completed(futures), total=len(futures), **bar):
+                if f.exception() is not None:  # stop early: slices not started are not run
+                    for g in futures:
+                        g.cancel()
+                    break
+    finally:
+        _FORKED = None
+    failed = [f for f in futures if not f.cancelled() and f.exception() is not None]
+    if failed:
+        raise failed[0].exception()  # the first failing slice in slice order
+    out = []
+    for f in futures:
+        result, counts = f.result()
+        for c, d in zip(counters, counts):
+            with c._lock:
+                for key, per in d.items():
+                    mine = c.counts.setdefault(key, {})
+                    for frame, v in per.items():
+                        mine[frame] = mine.get(frame, 0) + v
+        out.append(result)
+    return out
+
 
 # --------------------------------------------------------------------------------------------
 # write
@@ -180,6 +248,10 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
 # main entry
 
 
+#: what a worker returns of a RegisteredSlice (all but its selection)
+_SLICE_FIELDS = [f.name for f in fields(RegisteredSlice) if f.name != "selection"]
+
+
 def _default_workers() -> int:
     """The cores this process may use (a container's share, not the host's), at most 8."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -201,8 +273,9 @@ def process_capture(
     An existing store at ``out`` or report folder at ``report`` is replaced only with
     ``overwrite``, and only when btfscan wrote it (``docs/conventions.md``, "Outputs").
 
-    ``workers``: slices processed at once in the scan/select and register stages (threads;
-    default: one per core, at most 8). The result does not depend on it.
+    ``workers``: slices processed at once in the scan/select stage (threads) and the register
+    stage (forked processes where the system forks, else threads); default: one per core, at
+    most 8. The result does not depend on it.
     """
     from btfscan.io import check_output
 
@@ -240,12 +313,16 @@ def process_capture(
     stage = partial(slice_stage, inputs=inputs, plane=plane, registrar=registrar, cam=cam, und=und, cache=cache,
                     settings=settings)
 
-    def register(s, p):
+    def register(s, p):  # in a worker process: the slice's arrays and record (the selection stays here)
         r = stage(s, p)
-        s.kept.clear()  # the slice's frames kept from the scan and the frame choice
-        return r, None
+        s.kept.clear()  # the slice's frames kept from the scan and the frame choice (a worker's copy)
+        return {k: getattr(r, k) for k in _SLICE_FIELDS}, None
 
-    slices = per_slice(register, selections, desc="slices: register+compensate", stage="register+compensate")
+    parts = per_slice(register, selections, desc="slices: register+compensate", stage="register+compensate",
+                      processes=True)
+    slices = [RegisteredSlice(selection=s, **p) for s, p in zip(selections, parts)]
+    for s in selections:  # and this process's, after forked workers
+        s.kept.clear()
     with timer.stage("colour"):
         colour = colour_stage(inputs, slices, settings)
     with timer.stage("flatten"):

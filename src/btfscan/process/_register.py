@@ -499,7 +499,7 @@ def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, 
     h, w = int(shape[0]), int(shape[1])
     # rows first: (H, nc·C); then the columns of every (row, channel) in one product
     t = (A_r @ node.reshape(nr, nc * c)).reshape(h, nc, c).transpose(0, 2, 1).reshape(h * c, nc)
-    out = (t @ A_c.T).reshape(h, c, w).transpose(0, 2, 1).astype(np.float32)
+    out = (t @ A_c.T).reshape(h, c, w).transpose(0, 2, 1).astype(np.float32, order="C")
     return out.reshape(tuple(shape) + node.shape[2:])
 
 
@@ -518,6 +518,9 @@ def _cardinal_splines(nodes: tuple[int, ...], n: int) -> NDArray[np.float64]:
 
 def warp(image: NDArray, pmap: NDArray, *, interpolation: int = cv2.INTER_LINEAR) -> NDArray:
     """Sample ``image`` at ``pmap`` (from :func:`projection_map`)."""
+    pmap = np.asarray(pmap, np.float32)
+    if pmap.flags.c_contiguous:  # one two-channel map (the same samples as the two planes)
+        return cv2.remap(image, pmap, None, interpolation, borderMode=cv2.BORDER_REFLECT)
     return cv2.remap(image, pmap[..., 0], pmap[..., 1], interpolation, borderMode=cv2.BORDER_REFLECT)
 
 

@@ -25,19 +25,24 @@ from btfscan.process._frames import (
     INTRA_CODECS,
     FrameScan,
     FrameSelection,
+    FrameStore,
     GridCandidates,
+    KeptFrames,
     RotationModel,
     VideoInfo,
     fit_rotation,
+    grid_window,
     iter_frames,
     plane_frame_picks,
     range_warnings,
     scan_video,
     video_info,
     select_frames,
+    usable_frames,
 )
 from btfscan.process._register import BoardLayout, camera_centre, detect_border, solve_pose
 from btfscan.process._settings import SELECT_KEYS, ProcessSettings, search_window
+from btfscan.process._video import frame_rgb, rotate
 
 
 @dataclass
@@ -137,6 +142,83 @@ def _replace_failed(sel: FrameSelection, geo: dict, scan: FrameScan, settings: P
 
 #: the most bytes of decoded frames (YCbCr 4:2:0) a slice's scan keeps for the frame choice
 KEEP_BYTES = 512 * 2**20
+#: the bytes of each slice's FrameStore held in memory (the rest goes to a file in the stage cache)
+STORE_MEMORY_BYTES = 16 * 2**20
+#: share of the free disk space a slice's FrameStore may fill (a slice of 4K video beyond it is
+#: partly decoded again instead)
+STORE_DISK_SHARE = 1 / 32
+#: pixels kept around the board's projection in a stored frame's region
+STORE_MARGIN_PX = 32
+
+
+def board_region(img, k: int, *, cam: CameraModel, und: Undistorter, layout: BoardLayout, rig,
+                 label: str) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) of upright frame ``img`` (its index ``k``) that every later stage reads
+    during the whole turn: the projection of the disc that holds the board (the black reference
+    square, the chart and the dot, turning about the board's centre) at the pose measured in this
+    frame, with :data:`STORE_MARGIN_PX` pixels around it; None if the border is not found. The
+    camera circles the board's centre (``docs/conventions.md``): the disc's projection holds the
+    board at every azimuth of the turn, whatever the arm's speed."""
+    g = frame_geometry(img, k, cam, und, layout, label)
+    if isinstance(g, str):
+        return None
+    b = rig.board
+    # the chart's farthest patch, for a chart of up to 8 × 6 patches (the usual one has 6 × 4)
+    chart = np.hypot(*rig.chart.center_mm) + np.hypot(8.0, 6.0) * (rig.chart.patch_mm + rig.chart.gap_mm) / 2
+    radius = max(b.black_outer_mm * np.sqrt(2.0), chart, np.hypot(*b.dot_center_mm) + b.dot_diameter_mm) + 2.0
+    a = np.radians(np.arange(0.0, 360.0, 2.0))
+    ring = np.column_stack([radius * np.cos(a), radius * np.sin(a), np.zeros(a.size)])
+    pts, _ = cv2.projectPoints(ring, g.rvec, g.tvec, cam.K, cam.dist)
+    pts = pts.reshape(-1, 2)
+    h, w = img.shape[:2]
+    m = STORE_MARGIN_PX
+    x0, y0 = (max(0, int(np.floor(v)) - m) for v in pts.min(axis=0))
+    x1, y1 = min(w, int(np.ceil(pts[:, 0].max())) + m + 1), min(h, int(np.ceil(pts[:, 1].max())) + m + 1)
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        return None
+    return x0, y0, x1, y1
+
+
+def _coded_region(rect, info: VideoInfo) -> tuple[int, int, int, int]:
+    """An upright frame's region (x0, y0, x1, y1) in the coded frame (before the display rotation)."""
+    r = int(info.rotation) % 360
+    if r == 0:
+        return rect
+    wc, hc = (info.height, info.width) if r in (90, 270) else (info.width, info.height)
+    x0, y0, x1, y1 = rect
+    xs = rotate(np.broadcast_to(np.arange(wc, dtype=np.int32)[None, :], (hc, wc)), r)[y0:y1, x0:x1]
+    ys = rotate(np.broadcast_to(np.arange(hc, dtype=np.int32)[:, None], (hc, wc)), r)[y0:y1, x0:x1]
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def _frame_store(info: VideoInfo, *, cache: StageCache, cam, und, layout, rig, label: str) -> FrameStore:
+    """The :class:`FrameStore` of an inter-frame video's scan, its region found in its first frames."""
+    import shutil
+
+    def locate(frame, k):
+        img = frame_rgb(frame, info.colour, rotation=info.rotation)
+        rect = board_region(img, k, cam=cam, und=und, layout=layout, rig=rig, label=label)
+        return None if rect is None else _coded_region(rect, info)
+
+    free = shutil.disk_usage(cache.root).free
+    return FrameStore(cache.root, memory_bytes=STORE_MEMORY_BYTES, disk_bytes=int(free * STORE_DISK_SHARE),
+                      locate=locate)
+
+
+def register_frames(sel: FrameSelection, rot: RotationModel, scan: FrameScan, settings: ProcessSettings,
+                    start_azimuth: float, *, margin: int = 2) -> set[int]:
+    """The frames the register stage reads for a slice (its chosen frames and, with the grid
+    average, the frames of each grid azimuth's window; ``margin`` frames more on each side)."""
+    out = {int(f) for f in sel.frames}
+    if settings.resample and settings.grid_average_deg > 0:
+        ok = usable_frames(scan, dark=settings.dark, saturated=settings.saturated)
+        grid = [i for i, r in enumerate(sel.role) if r == "grid"]
+        for t in np.mod(start_azimuth + np.asarray(sel.target_azimuth)[grid], 360.0):
+            f, _ = grid_window(rot, float(t), settings.grid_average_deg, n_frames=scan.n_frames, usable=ok,
+                               positions=scan.positions if scan.variable else None)
+            for k in f.tolist():
+                out.update(range(k - margin, k + margin + 1))
+    return out
 
 # a slice whose sample region is clipped in this share of its pixels in the median frame is overexposed
 CLIPPED_WARN = 0.02
@@ -260,7 +342,7 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
     skey = stage_key("scan", files={"video": path}, reduce=settings.scan_reduce,
                      colour=[cam_rig.range, cam_rig.matrix])
     hit = cache.load(skey)
-    cands = None
+    cands = store = None
     if hit is None:
         info = video_info(path, colour_range=cam_rig.range, colour_matrix=cam_rig.matrix)
         if info.codec not in INTRA_CODECS and info.n_frames > 2:
@@ -272,8 +354,10 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
                 saturated=settings.saturated, rate=_dropping_rate(info))
             if cands.capacity * info.width * info.height * 1.5 > KEEP_BYTES:  # 4K: decode them again instead
                 cands = None
+            # and every frame's region around the board, for the choice's other frames and the later stages
+            store = _frame_store(info, cache=cache, cam=cam, und=und, layout=layout, rig=rig, label=label)
         scan = scan_video(path, reduce=settings.scan_reduce, progress=progress, label=entry.name, info=info,
-                          candidates=cands)
+                          candidates=cands, store=store)
         cache.save(skey, scan.to_arrays(), {"info": asdict(scan.info), "scale": scan.scale,
                                             "luma_range": list(scan.luma_range)})
     else:
@@ -287,21 +371,30 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
     selkey = stage_key("select", settings=settings.subset(SELECT_KEYS), scan=skey, camera=cam.to_dict(),
                        layout=layout.to_dict(), rig=[rig.gantry.start_camera_azimuth_deg, entry.camera_rotation])
     hit = cache.load(selkey)
-    kept: dict = {}
+    kept: KeptFrames | dict = {}
     if hit is None:
         inter = scan.info.codec not in INTRA_CODECS
         retain: dict | None = {} if inter else None
         sel, rot, geo = _select_slice(rig, entry, path, scan, cam, und, layout, settings, progress, label,
-                                      kept=None if cands is None else cands.frames, retain=retain)
+                                      kept=None if cands is None and store is None else
+                                      KeptFrames(None if cands is None else cands.frames, store),
+                                      retain=retain)
         if inter:
             # decoded here already and kept: the plane fit's frames, and the bright and specular
-            # ones (whose groups of pictures the register stage then need not decode)
+            # ones, whole; and the store's regions of the frames the register stage reads
             pool = {**(cands.frames if cands is not None else {}), **retain}
             picks = [i for i, r in enumerate(sel.role) if r != "grid"]
             if settings.fit_plane:
                 picks += plane_frame_picks(sel.role, settings.plane_frames_per_slice)
-            kept = {int(sel.frames[i]): pool[int(sel.frames[i])] for i in picks if int(sel.frames[i]) in pool}
-        cands = retain = None
+            if store is not None:  # the store holds them all (their regions: what the later stages read)
+                store.keep_only(register_frames(sel, rot, scan, settings, rig.gantry.start_camera_azimuth_deg))
+                kept = KeptFrames(None, store)
+            else:
+                kept = KeptFrames({int(sel.frames[i]): pool[int(sel.frames[i])] for i in picks
+                                   if int(sel.frames[i]) in pool})
+        elif store is not None:
+            store.close()
+        cands = retain = store = None
         gs = [geo[int(f)] for f in sel.frames]
         if any(isinstance(g, str) for g in gs):  # measured in round 1 only: measure now
             raise BtfscanError(next(g for g in gs if isinstance(g, str)))
@@ -312,6 +405,9 @@ def select_stage(item: tuple[Any, Path], progress: bool, *, rig, cam: CameraMode
         poses, m = hit
         sel = FrameSelection.from_dict(m["selection"])
         rot = RotationModel(**m["rotation"])
+        if store is not None:  # a scan run again beside a cached choice: its frames for the later stages
+            store.keep_only(register_frames(sel, rot, scan, settings, rig.gantry.start_camera_azimuth_deg))
+            kept, store = KeptFrames(None, store), None
     result = SliceSelection(entry=entry, path=path, index=rig.canonical_index(entry), scan=scan, frames=sel,
                             rotation=rot, poses=poses, key=selkey, kept=kept)
     return result, {"scan": t_scan, "select": time.perf_counter() - t0}

@@ -27,16 +27,19 @@ from btfscan.process._photometric import (
     linearize,
     resample_azimuth,
 )
+from btfscan.process._pixels import FramePixels
 from btfscan.process._register import (
     SamplePlane,
     camera_centre,
+    detect_border,
     from_lattice,
     lattice_nodes,
     projection_map,
+    solve_pose,
     texel_grid_mm,
     warp,
 )
-from btfscan.process._select import SliceSelection, frame_geometry
+from btfscan.process._select import FrameGeometry, SliceSelection, _rotated_pose, frame_geometry
 from btfscan.process._settings import SLICE_KEYS, WARP_INTERPOLATION, WINDOW_KEYS, ProcessSettings
 from btfscan.process._stages import CaptureInputs, PlaneFit
 
@@ -76,10 +79,13 @@ class FrameRegistrar:
                                                                                                     self.lat_cols)]
         self.lat_3d = np.stack([self.lat_x, self.lat_y, plane.z(self.lat_x, self.lat_y)], axis=-1)
 
-    def __call__(self, raw: np.ndarray, rvec, tvec, spec: SliceSpec, label: str, *, chart: bool = True):
+    def __call__(self, raw, rvec, tvec, spec: SliceSpec, label: str, *, chart: bool = True):
         """(compensated crop (n, n, 3) float32, directions (θi, φi, θv, φv), chart readings (24, 3)
         divided by cos θi (NaN where clipped; None unless ``chart``), exposure factor K at the crop
-        centre)."""
+        centre). ``raw``: the frame, upright 8-bit RGB (H, W, 3) or a :class:`FramePixels` (of
+        which only the pixels read are converted)."""
+        px = raw if isinstance(raw, FramePixels) else FramePixels(np.asarray(raw), None, label=label)
+        H, W = px.shape[:2]
         pm = projection_map(rvec, tvec, self.cam.K, self.cam.dist, size=self.n_px, pitch_mm=self.pitch,
                             plane=self.plane)
         # black reference points (board plane) and chart points
@@ -90,18 +96,28 @@ class FrameRegistrar:
         if chart:
             ipc, _ = cv2.projectPoints(self.patch_3d, rvec, tvec, self.cam.K, self.cam.dist)
             ipc = ipc.reshape(-1, 2).astype(np.float32)
-        # linearise only the part of the frame that is read (with the interpolation's margin)
-        pts = [pm.reshape(-1, 2), ip] + ([ipc] if ipc is not None else [])
+        # the part of the frame that is read (with the interpolation's margin)
+        pts = [ip] + ([ipc] if ipc is not None else [])
         xy = np.concatenate([np.ascontiguousarray(p.T) for p in pts], axis=1)  # (2, N): fast row reductions
-        lo, hi = xy.min(axis=1), xy.max(axis=1)
+        pmc = np.ascontiguousarray(pm.reshape(-1, 2).T)
+        clo, chi = pmc.min(axis=1), pmc.max(axis=1)
+        lo, hi = np.minimum(xy.min(axis=1), clo), np.maximum(xy.max(axis=1), chi)
         x0, y0 = (max(0, int(np.floor(v)) - 4) for v in lo)
-        x1, y1 = min(raw.shape[1], int(np.ceil(hi[0])) + 5), min(raw.shape[0], int(np.ceil(hi[1])) + 5)
+        x1, y1 = min(W, int(np.ceil(hi[0])) + 5), min(H, int(np.ceil(hi[1])) + 5)
         if x1 - x0 < 2 or y1 - y0 < 2:
             raise BtfscanError(f"{label}: the sample is not in the frame")
         off = np.array([x0, y0], np.float32)
-        lin = linearize(raw[y0:y1, x0:x1], self.rig.camera.response)
-        crop = warp(lin, pm - off, interpolation=WARP_INTERPOLATION[self.settings.warp_interpolation])
+        # the crop: its own window of the frame linearised (every tap of the interpolation inside it)
+        cx0, cy0 = (max(0, int(np.floor(v)) - 4) for v in clo)
+        cx1, cy1 = min(W, int(np.ceil(chi[0])) + 5), min(H, int(np.ceil(chi[1])) + 5)
+        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+            raise BtfscanError(f"{label}: the sample is not in the frame")
+        lin_crop = linearize(px.region(cx0, cy0, cx1, cy1), self.rig.camera.response)
+        crop = warp(lin_crop, pm - np.array([cx0, cy0], np.float32),
+                    interpolation=WARP_INTERPOLATION[self.settings.warp_interpolation])
         np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
+        # the points: only the pixels their samples read, in a window of the frame's box
+        lin, rawb = _point_pixels(px, pts, (x0, y0, x1, y1), self.rig.camera.response)
         tv, pv = view_angles(rvec, tvec, self.plane)
         C = camera_centre(rvec, tvec)
         L = light_position(spec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0),
@@ -111,7 +127,7 @@ class FrameRegistrar:
         ipl = ip - off
         vals = cv2.remap(lin, ipl[:, 0:1], ipl[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=(np.nan, np.nan, np.nan)).reshape(-1, 3)
-        rawv = cv2.remap(raw, ip[:, 0:1], ip[:, 1:2], cv2.INTER_NEAREST).reshape(-1, 3)
+        rawv = cv2.remap(rawb, ipl[:, 0:1], ipl[:, 1:2], cv2.INTER_NEAREST).reshape(-1, 3)
         okp = np.all(np.isfinite(vals), axis=1) & np.all(rawv < 250, axis=1)
         if okp.sum() < 12:
             raise BtfscanError(f"{label}: the black reference beyond the border is not visible "
@@ -137,7 +153,7 @@ class FrameRegistrar:
         # chart readings, compensated and divided by cos θi at each patch
         ipcl = ipc - off
         cv_ = cv2.remap(lin, ipcl[:, 0:1], ipcl[:, 1:2], cv2.INTER_LINEAR).reshape(len(self.centres), -1, 3)
-        cr = cv2.remap(raw, ipc[:, 0:1], ipc[:, 1:2], cv2.INTER_NEAREST).reshape(len(self.centres), -1, 3)
+        cr = cv2.remap(rawb, ipcl[:, 0:1], ipcl[:, 1:2], cv2.INTER_NEAREST).reshape(len(self.centres), -1, 3)
         ratio = np.asarray(compensation_factor(self.bpts[okp], vals[okp], Bref, self.centres[:, 0],
                                                self.centres[:, 1], degree=self.settings.black_degree,
                                                model_black=mb, model_target=mc), np.float64)
@@ -146,6 +162,29 @@ class FrameRegistrar:
         sat = np.any(cr >= 250, axis=(1, 2)) | np.any(cr <= 2, axis=(1, 2))
         pv_[sat] = np.nan
         return crop, meas, pv_, kscale
+
+
+def _point_pixels(px: FramePixels, pts: list[np.ndarray], box: tuple[int, int, int, int],
+                  response: str) -> tuple[np.ndarray, np.ndarray]:
+    """(linear float32, 8-bit) images (h, w, 3) of the box (x0, y0, x1, y1) of frame ``px`` in
+    which the pixels that bilinear and nearest samples (:func:`cv2.remap`) at ``pts`` ((N, 2)
+    float32 frame coordinates) read hold the frame's values; the others are undefined. OpenCV
+    truncates a position to 1/32 pixel and reads the 2×2 pixels from (⌊x⌋, ⌊y⌋); the nearest
+    pixel (rounded half to even) is one of them."""
+    x0, y0, x1, y1 = box
+    w = x1 - x0
+    p = np.concatenate(pts)
+    q = np.clip(np.nan_to_num(np.floor(p), nan=0.0, posinf=0.0, neginf=0.0), -2.0**30, 2.0**30).astype(np.int64)
+    step = np.arange(2)
+    xs = np.clip(q[:, 0:1] + step, x0, x1 - 1)[:, None, :]
+    ys = np.clip(q[:, 1:2] + step, y0, y1 - 1)[:, :, None]
+    idx = ((ys - y0) * w + (xs - x0)).ravel()
+    rgb = px.pixels(idx // w + y0, idx % w + x0)
+    raw = np.empty((y1 - y0, w, 3), np.uint8)
+    lin = np.empty((y1 - y0, w, 3), np.float32)
+    raw.reshape(-1, 3)[idx] = rgb
+    lin.reshape(-1, 3)[idx] = linearize(rgb, response)
+    return lin, raw
 
 
 @dataclass(frozen=True)
@@ -176,6 +215,32 @@ class RegisteredSlice:
     @property
     def path(self):
         return self.selection.path
+
+
+def _neighbour_geometry(px: FramePixels, k: int, cam: CameraModel, und: Undistorter, layout, label: str, predict,
+                        near) -> FrameGeometry | str:
+    """:func:`~btfscan.process._select.frame_geometry` of frame ``k`` seeded by the pose ``near``
+    (rvec, tvec, Δφ) of a measured frame: the border searched in its neighbourhood, of which only
+    the pixels the undistortion reads are converted; the whole frame searched if it misses."""
+    rv, tv = _rotated_pose(*near)
+    hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
+    hint = hint.reshape(4, 2)
+    pad = 24
+    x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
+    x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
+    if x1 <= und.camera.width and y1 <= und.camera.height:
+        roi = und.region_from(lambda a, b, c, d: cv2.cvtColor(px.region(a, b, c, d), cv2.COLOR_RGB2GRAY),
+                              x0, y0, x1, y1)
+        try:
+            d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
+        except BtfscanError:
+            d = None
+        if d is not None:
+            corners = d.corners + [x0, y0]
+            rvec, tvec = solve_pose(corners, layout, cam.K)
+            C = camera_centre(rvec, tvec)
+            return FrameGeometry(int(k), corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0))
+    return frame_geometry(px.full(), k, cam, und, layout, label, predict)
 
 
 def _window_members(s: SliceSelection, targets: np.ndarray, settings: ProcessSettings) -> dict[int, list]:
@@ -233,9 +298,11 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
         wa = whit[0]
         window_pose = {int(f): None for f in wa["failed"]}
         window_pose.update({int(f): (r, t) for f, r, t in zip(wa["frames"], wa["rvec"], wa["tvec"])})
-    for k, img in iter_frames(s.path, wanted, progress=progress, label=entry.name,
-                              scan=s.scan, kept=getattr(s, "kept", None)):
+    info = s.scan.info
+    for k, fr in iter_frames(s.path, wanted, progress=progress, label=entry.name,
+                             scan=s.scan, kept=getattr(s, "kept", None), convert=False):
         frame_label = f"slice {entry.name} frame {k}"
+        img = FramePixels(fr, info.colour, rotation=info.rotation, label=f"{s.path}: frame {k}")
         if k in index:  # a chosen frame: its failures were handled by the selection
             i = index[k][0]
             reg = registrar(img, s.poses["rvec"][i], s.poses["tvec"][i], spec, frame_label)
@@ -246,7 +313,7 @@ def slice_stage(s: SliceSelection, progress: bool, *, inputs: CaptureInputs, pla
                 gi = grid[members[k][0][0]]  # the chosen frame of the (first) window it is in
                 near = (s.poses["rvec"][gi], s.poses["tvec"][gi],
                         float(circular_difference(predict(k), predict(int(sel.frames[gi])))))
-                geo = frame_geometry(img, k, cam, und, layout, f"slice {entry.name}", predict, near=near)
+                geo = _neighbour_geometry(img, k, cam, und, layout, f"slice {entry.name}", predict, near)
                 bad = isinstance(geo, str) or abs(float(circular_difference(geo.phi_v_board, predict(k)))) > tol
                 window_pose[k] = None if bad else (geo.rvec, geo.tvec)
             if window_pose[k] is None:

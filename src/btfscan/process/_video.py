@@ -97,21 +97,36 @@ def resolve_colour(stream, *, range: str = "auto", matrix: str = "auto", label: 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _yuv_to_rgb(Y, U, V, sx, sy, c, out):  # pragma: no cover - compiled
+    # R = ys·(Y − y0) + r_v·cs·(V − 128) + ½ and so on, in float32, each term from a table of the
+    # 256 sample values (the same products as computed per pixel), truncated into 0..255
     H, W = Y.shape
     y0, ys, cs, rv, gu, gv, bu = c[0], c[1], c[2], c[3], c[4], c[5], c[6]
+    ly = np.empty(256, np.float32)
+    rvv = np.empty(256, np.float32)
+    guu = np.empty(256, np.float32)
+    gvv = np.empty(256, np.float32)
+    buu = np.empty(256, np.float32)
+    for a in range(256):
+        ly[a] = (np.float32(a) - y0) * ys
+        t = (np.float32(a) - np.float32(128.0)) * cs
+        rvv[a] = rv * t
+        guu[a] = gu * t
+        gvv[a] = gv * t
+        buu[a] = bu * t
+    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
     for i in range(H):
         ci = i // sy
         for j in range(W):
-            cj = j // sx
-            yy = (np.float32(Y[i, j]) - y0) * ys
-            u = (np.float32(U[ci, cj]) - np.float32(128.0)) * cs
-            v = (np.float32(V[ci, cj]) - np.float32(128.0)) * cs
-            r = yy + rv * v + np.float32(0.5)
-            g = yy - gu * u - gv * v + np.float32(0.5)
-            b = yy + bu * u + np.float32(0.5)
-            out[i, j, 0] = np.uint8(min(max(r, np.float32(0.0)), np.float32(255.0)))
-            out[i, j, 1] = np.uint8(min(max(g, np.float32(0.0)), np.float32(255.0)))
-            out[i, j, 2] = np.uint8(min(max(b, np.float32(0.0)), np.float32(255.0)))
+            cj = j >> 1 if sx == 2 else j // sx
+            yy = ly[Y[i, j]]
+            u = U[ci, cj]
+            v = V[ci, cj]
+            r = yy + rvv[v] + half
+            g = yy - guu[u] - gvv[v] + half
+            b = yy + buu[u] + half
+            out[i, j, 0] = np.uint8(min(max(r, zero), top))
+            out[i, j, 1] = np.uint8(min(max(g, zero), top))
+            out[i, j, 2] = np.uint8(min(max(b, zero), top))
 
 
 def _plane(frame, k: int, h: int, w: int) -> NDArray[np.uint8]:
@@ -132,6 +147,8 @@ def frame_rgb(frame, colour: VideoColour, *, rotation: int = 0) -> NDArray[np.ui
     """A decoded frame as upright 8-bit RGB (H, W, 3): its YCbCr samples through ``colour``'s
     range and matrix, then turned by ``rotation`` degrees counter-clockwise (the stream's display
     matrix, a multiple of 90°). Pixel formats other than planar YCbCr go through FFmpeg."""
+    if isinstance(frame, StoredFrame):
+        return rotate(frame.rgb(colour), rotation)
     name = frame.format.name
     if name in _PLANAR:
         sx, sy = _PLANAR[name]
@@ -144,6 +161,64 @@ def frame_rgb(frame, colour: VideoColour, *, rotation: int = 0) -> NDArray[np.ui
     else:
         out = frame.to_ndarray(format="rgb24")
     return rotate(out, rotation)
+
+
+class StoredFrame:
+    """A decoded frame's YCbCr samples (as coded: before any rotation) kept after the decoder has
+    moved on: the planes of the region ``x0, y0`` (even, for 4:2:0) of size ``Y.shape`` of a frame
+    of ``height`` × ``width`` (``docs/processing.md``, "Decoding"). :meth:`rgb` is what
+    :func:`frame_rgb` gives for the whole frame inside the region, black outside it."""
+
+    __slots__ = ("Y", "U", "V", "x0", "y0", "height", "width", "format_name")
+
+    def __init__(self, Y, U, V, x0: int, y0: int, height: int, width: int, format_name: str):
+        self.Y, self.U, self.V = Y, U, V
+        self.x0, self.y0, self.height, self.width, self.format_name = int(x0), int(y0), height, width, format_name
+
+    @classmethod
+    def from_frame(cls, frame, region: tuple[int, int, int, int] | None = None) -> "StoredFrame | None":
+        """The samples of a decoded PyAV ``frame`` in ``region`` (x0, y0, x1, y1 as coded; aligned
+        down/up to the chroma subsampling; the whole frame if None), copied; None for a pixel
+        format that is not planar 8-bit YCbCr."""
+        v = cls.views(frame, region)
+        return None if v is None else cls(*(np.array(p) for p in v[:3]), *v[3:])
+
+    @staticmethod
+    def views(frame, region: tuple[int, int, int, int] | None = None):
+        """(Y, U, V views into the decoded ``frame``'s planes, x0, y0, height, width, format) of
+        ``region`` as :meth:`from_frame` keeps it, without copying; None for other pixel formats."""
+        name = frame.format.name
+        if name not in _PLANAR:
+            return None
+        sx, sy = _PLANAR[name]
+        h, w = frame.height, frame.width
+        x0, y0, x1, y1 = (0, 0, w, h) if region is None else region
+        x0, y0 = max(0, int(x0) // sx * sx), max(0, int(y0) // sy * sy)
+        x1, y1 = min(w, -(-int(x1) // sx) * sx), min(h, -(-int(y1) // sy) * sy)
+        if x1 <= x0 or y1 <= y0:
+            x0, y0, x1, y1 = 0, 0, w, h
+        cs = (slice(y0 // sy, -(-y1 // sy)), slice(x0 // sx, -(-x1 // sx)))
+        return (_plane(frame, 0, h, w)[y0:y1, x0:x1], _plane(frame, 1, -(-h // sy), -(-w // sx))[cs],
+                _plane(frame, 2, -(-h // sy), -(-w // sx))[cs], x0, y0, h, w, name)
+
+    @property
+    def nbytes(self) -> int:
+        return self.Y.nbytes + self.U.nbytes + self.V.nbytes
+
+    def rgb(self, colour: VideoColour) -> NDArray[np.uint8]:
+        """8-bit RGB (height, width, 3) as coded, through ``colour``: the region converted exactly
+        as the whole frame would be, its edge pixels repeated outside it (the scene's background
+        still reaches the frame's edges, as a search for the board over the whole frame expects)."""
+        sx, sy = _PLANAR[self.format_name]
+        hh, ww = self.Y.shape
+        out = np.empty((hh, ww, 3), np.uint8)
+        _yuv_to_rgb(self.Y, self.U, self.V, sx, sy, colour.coefficients(), out)
+        if (hh, ww) == (self.height, self.width):
+            return out
+        import cv2
+
+        return cv2.copyMakeBorder(out, self.y0, self.height - self.y0 - hh, self.x0, self.width - self.x0 - ww,
+                                  cv2.BORDER_REPLICATE)
 
 
 def rotate(img: np.ndarray, rotation: int) -> np.ndarray:

@@ -91,7 +91,8 @@ class ExtrapolationBound:
     """The bound U of the module docstring for one geometry and one linear map ``matrix`` (T, S).
 
     The ``model`` method applies it in its one pass over the targets (``_model._apply_fused``, from
-    ``bsel``, the half-vector neighbours ``nb_*`` and the map's rows ``m_*``).
+    ``bsel``, the half-vector neighbours ``nb_*``, their sets ``nb_set``, the target ``order`` and the
+    map's rows ``m_*``).
     """
 
     def __init__(self, slice_directions: ArrayLike, target_directions: ArrayLike, matrix, *,
@@ -106,10 +107,18 @@ class ExtrapolationBound:
         self.tsel = np.nonzero(self.mask)[0].astype(np.int64)
         ptr, idx = half_vector_neighbours(sd, td[self.tsel], cone_deg=self.cone_deg)
         self.nb_ptr, self.nb_idx = ptr, idx
+        #: per row j: which distinct neighbour set it has (targets sharing a set share its maxima), and
+        #: an order of all targets that visits each set's targets one after another (bound rows by set)
+        keys = {}
+        self.nb_set = np.array([keys.setdefault(idx[ptr[j]:ptr[j + 1]].tobytes(), len(keys))
+                                for j in range(len(self.tsel))], dtype=np.int64)
+        rank = np.full(len(td), -1, dtype=np.int64)
+        rank[self.tsel] = self.nb_set
+        self.order = np.argsort(rank, kind="stable").astype(np.int64)
         full = matrix.tocsr()
         #: the linear map's rows (CSR, all targets) and, per target, its row j of the bound (−1: none)
         self.m_ptr = full.indptr.astype(np.int64)
         self.m_idx = full.indices.astype(np.int64)
-        self.m_dat = full.data.astype(np.float64)
+        self.m_dat = full.data.astype(np.float32)
         self.bsel = np.full(len(td), -1, dtype=np.int64)
         self.bsel[self.tsel] = np.arange(len(self.tsel))

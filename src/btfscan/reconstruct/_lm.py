@@ -25,8 +25,14 @@ def _model_and_cost(B, c, y, sat, delta, m):
     S = y.shape[0]
     cost = 0.0
     d2 = delta * delta
+    c0 = c[0]
+    c1 = c[1]
+    c2 = c[2]
+    B0 = B[0]
+    B1 = B[1]
+    B2 = B[2]
     for s in range(S):
-        ms = c[0] * B[0, s] + c[1] * B[1, s] + c[2] * B[2, s]
+        ms = c0 * B0[s] + c1 * B1[s] + c2 * B2[s]
         m[s] = ms
         rs = y[s] - ms
         rs = 0.0 if (sat[s] & (rs < 0.0)) else rs
@@ -54,7 +60,11 @@ def _clip(th, lo, hi):
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _basis_jac(th, geo, c, B, J):
-    """Columns 2–6 of J (S, 7): derivative of the model cᵀB w.r.t. ψ, ln αx, ln αy, F0, ln w."""
+    """Rows 2–6 of J (7, S): derivative of the model cᵀB w.r.t. ψ, ln αx, ln αy, F0, ln w.
+
+    Two branch-free passes over the samples (rows of J contiguous; at most three rows written per
+    pass, so the vectoriser's alias checks stay few and both passes vectorise): 0 where the sample
+    faces away from the normal (l·n ≤ 0), and the lobe's rows 0 where its basis function is."""
     nx, ny, nz, ux, uy, uz, wx, wy, wz = _frame(th)
     ax = math.exp(th[3])
     ay = math.exp(th[4])
@@ -68,29 +78,48 @@ def _basis_jac(th, geo, c, B, J):
     iw = 1.0 / wr
     c1 = c[1]
     c2 = c[2]
-    for s in range(geo.shape[1]):
-        J[s, 2] = 0.0
-        J[s, 3] = 0.0
-        J[s, 4] = 0.0
-        J[s, 5] = 0.0
-        J[s, 6] = 0.0
-        lx = geo[0, s]
-        ly = geo[1, s]
-        lz = geo[2, s]
+    S = geo.shape[1]
+    gl0 = geo[0]
+    gl1 = geo[1]
+    gl2 = geo[2]
+    gv0 = geo[3]
+    gv1 = geo[4]
+    gv2 = geo[5]
+    gh0 = geo[6]
+    gh1 = geo[7]
+    gh2 = geo[8]
+    glv = geo[9]
+    gf5 = geo[10]
+    B1 = B[1]
+    B2 = B[2]
+    J2 = J[2]
+    J3 = J[3]
+    J4 = J[4]
+    J5 = J[5]
+    J6 = J[6]
+    # F0 and the retro width
+    for s in range(S):
+        ln = gl0[s] * nx + gl1[s] * ny + gl2[s] * nz
+        z = (1.0 - glv[s]) * iw
+        b1 = B1[s]
+        f5 = gf5[s]
+        # F0: b1 ∝ (1 + kf F5), dkf/dF0 = −1/F0²
+        J5[s] = c1 * b1 * (-f5 / (f0 * f0)) / (1.0 + kf * f5) if ((ln > 0.0) & (b1 != 0.0)) else 0.0
+        J6[s] = c2 * B2[s] * 2.0 * z / (1.0 + z) if ln > 0.0 else 0.0
+    # ψ, ln αx, ln αy
+    for s in range(S):
+        lx = gl0[s]
+        ly = gl1[s]
+        lz = gl2[s]
         ln = lx * nx + ly * ny + lz * nz
-        if ln <= 0.0:
-            continue
-        z = (1.0 - geo[9, s]) * iw
-        J[s, 6] = c2 * B[2, s] * 2.0 * z / (1.0 + z)
-        b1 = B[1, s]
-        if b1 == 0.0:
-            continue
-        vx = geo[3, s]
-        vy = geo[4, s]
-        vz = geo[5, s]
-        hx = geo[6, s]
-        hy = geo[7, s]
-        hz = geo[8, s]
+        b1 = B1[s]
+        on = (ln > 0.0) & (b1 != 0.0)
+        vx = gv0[s]
+        vy = gv1[s]
+        vz = gv2[s]
+        hx = gh0[s]
+        hy = gh1[s]
+        hz = gh2[s]
         vn = vx * nx + vy * ny + vz * nz
         hn = hx * nx + hy * ny + hz * nz
         hu = hx * ux + hy * uy + hz * uz
@@ -100,8 +129,8 @@ def _basis_jac(th, geo, c, B, J):
         lw = lx * wx + ly * wy + lz * wz
         vu = vx * ux + vy * uy + vz * uz
         vw = vx * wx + vy * wy + vz * wz
-        il2 = 1.0 / (ln * ln)
-        iv2 = 1.0 / (vn * vn)
+        il2 = 1.0 / max(ln * ln, 1e-300)
+        iv2 = 1.0 / max(vn * vn, 1e-300)
         Sl = math.sqrt(1.0 + (lu * lu * ax2 + lw * lw * ay2) * il2)
         Sv = math.sqrt(1.0 + (vu * vu * ax2 + vw * vw * ay2) * iv2)
         iSS = 1.0 / (Sl + Sv)
@@ -111,62 +140,74 @@ def _basis_jac(th, geo, c, B, J):
         dq = 2.0 * hu * hw * (iax2 - iay2)
         d2 = 2.0 * (ax2 - ay2)
         dS = 0.5 * (lu * lw * d2 * il2 / Sl + vu * vw * d2 * iv2 / Sv)
-        J[s, 2] = cb * (-2.0 * dq * iq - dS * iSS)
+        J2[s] = cb * (-2.0 * dq * iq - dS * iSS) if on else 0.0
         # ln αx
         dq = -2.0 * hu * hu * iax2
         dS = 0.5 * (2.0 * lu * lu * ax2 * il2 / Sl + 2.0 * vu * vu * ax2 * iv2 / Sv)
-        J[s, 3] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS)
+        J3[s] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS) if on else 0.0
         # ln αy
         dq = -2.0 * hw * hw * iay2
         dS = 0.5 * (2.0 * lw * lw * ay2 * il2 / Sl + 2.0 * vw * vw * ay2 * iv2 / Sv)
-        J[s, 4] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS)
-        # F0: b1 ∝ (1 + kf F5), dkf/dF0 = −1/F0²
-        f5 = geo[10, s]
-        J[s, 5] = cb * (-f5 / (f0 * f0)) / (1.0 + kf * f5)
+        J4[s] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS) if on else 0.0
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _kaufman(B, c, w, J):
-    """Project J's columns off the span of the free basis functions (weighted), in place."""
+    """Project J's rows (J (P, S)) off the span of the free basis functions (weighted), in place."""
     S = B.shape[1]
-    P = J.shape[1]
+    P = J.shape[0]
     f0 = 1.0 if c[0] > 0.0 else 0.0
     f1 = 1.0 if c[1] > 0.0 else 0.0
     f2 = 1.0 if c[2] > 0.0 else 0.0
     if f0 + f1 + f2 == 0.0:
         return
+    B0 = B[0]
+    B1 = B[1]
+    B2 = B[2]
     g00 = 0.0
     g01 = 0.0
     g02 = 0.0
     g11 = 0.0
     g12 = 0.0
     g22 = 0.0
-    R = np.zeros((3, P))
     for s in range(S):
         ws = w[s]
-        b0 = ws * B[0, s] * f0
-        b1 = ws * B[1, s] * f1
-        b2 = ws * B[2, s] * f2
-        g00 += b0 * B[0, s]
-        g01 += b0 * B[1, s]
-        g02 += b0 * B[2, s]
-        g11 += b1 * B[1, s]
-        g12 += b1 * B[2, s]
-        g22 += b2 * B[2, s]
-        for j in range(P):
-            x = J[s, j]
-            R[0, j] += b0 * x
-            R[1, j] += b1 * x
-            R[2, j] += b2 * x
+        b0 = B0[s]
+        b1 = B1[s]
+        b2 = B2[s]
+        g00 += ws * b0 * b0
+        g01 += ws * b0 * b1
+        g02 += ws * b0 * b2
+        g11 += ws * b1 * b1
+        g12 += ws * b1 * b2
+        g22 += ws * b2 * b2
+    g00 *= f0
+    g11 *= f1
+    g22 *= f2
+    R = np.empty((3, P))
+    for j in range(P):
+        Jj = J[j]
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        for s in range(S):
+            ws = w[s]
+            x = Jj[s]
+            r0 += ws * B0[s] * x
+            r1 += ws * B1[s] * x
+            r2 += ws * B2[s] * x
+        R[0, j] = r0 * f0
+        R[1, j] = r1 * f1
+        R[2, j] = r2 * f2
     # inactive rows/cols -> identity (their R rows are 0, so their coefficients are 0)
     g01 *= f0 * f1
     g02 *= f0 * f2
     g12 *= f1 * f2
     tr = g00 + g11 + g22
     eps = 1e-12 * tr + 1e-300
-    g00 = g00 * f0 + (1.0 - f0) + eps
-    g11 = g11 * f1 + (1.0 - f1) + eps
-    g22 = g22 * f2 + (1.0 - f2) + eps
+    g00 = g00 + (1.0 - f0) + eps
+    g11 = g11 + (1.0 - f1) + eps
+    g22 = g22 + (1.0 - f2) + eps
     A00 = g11 * g22 - g12 * g12
     A01 = g02 * g12 - g01 * g22
     A02 = g01 * g12 - g02 * g11
@@ -177,20 +218,37 @@ def _kaufman(B, c, w, J):
     if not (det > 0.0):
         return
     idet = 1.0 / det
-    Z = np.empty((3, P))
     for j in range(P):
         r0 = R[0, j]
         r1 = R[1, j]
         r2 = R[2, j]
-        Z[0, j] = (A00 * r0 + A01 * r1 + A02 * r2) * idet * f0
-        Z[1, j] = (A01 * r0 + A11 * r1 + A12 * r2) * idet * f1
-        Z[2, j] = (A02 * r0 + A12 * r1 + A22 * r2) * idet * f2
-    for s in range(S):
-        b0 = B[0, s]
-        b1 = B[1, s]
-        b2 = B[2, s]
-        for j in range(P):
-            J[s, j] -= b0 * Z[0, j] + b1 * Z[1, j] + b2 * Z[2, j]
+        z0 = (A00 * r0 + A01 * r1 + A02 * r2) * idet * f0
+        z1 = (A01 * r0 + A11 * r1 + A12 * r2) * idet * f1
+        z2 = (A02 * r0 + A12 * r1 + A22 * r2) * idet * f2
+        Jj = J[j]
+        for s in range(S):
+            Jj[s] -= B0[s] * z0 + B1[s] * z1 + B2[s] * z2
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _normal_equations(J, w, y, m, A, g):
+    """A (P, P) = Jᵀ diag(w) J and g (P) = Jᵀ diag(w) (y − m) of J (P, S): one dot product over the
+    samples per entry, so each vectorises."""
+    P = J.shape[0]
+    S = J.shape[1]
+    for i in range(P):
+        Ji = J[i]
+        gi = 0.0
+        for s in range(S):
+            gi += Ji[s] * (w[s] * (y[s] - m[s]))
+        g[i] = gi
+        for k in range(i + 1):
+            Jk = J[k]
+            aik = 0.0
+            for s in range(S):
+                aik += w[s] * Ji[s] * Jk[s]
+            A[i, k] = aik
+            A[k, i] = aik
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -204,7 +262,7 @@ def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
     """
     S = geo.shape[1]
     P = 7
-    J = np.empty((S, P))
+    J = np.empty((P, S))
     A = np.empty((P, P))
     Ad = np.empty((P, P))
     g = np.empty(P)
@@ -234,26 +292,12 @@ def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
                 trial[i] = th[i]
             trial[j] = th[j] + 1e-6
             _basis(trial, geo, Bt)
+            Jj = J[j]
             for s in range(S):
-                J[s, j] = ((c[0] * Bt[0, s] + c[1] * Bt[1, s] + c[2] * Bt[2, s]) - m[s]) * 1e6
+                Jj[s] = ((c[0] * Bt[0, s] + c[1] * Bt[1, s] + c[2] * Bt[2, s]) - m[s]) * 1e6
         _kaufman(B, c, w, J)
-        for i in range(P):
-            g[i] = 0.0
-            for k in range(P):
-                A[i, k] = 0.0
-        for s in range(S):
-            ws = w[s]
-            if ws == 0.0:
-                continue
-            rs = ws * (y[s] - m[s])
-            for i in range(P):
-                wj = ws * J[s, i]
-                g[i] += J[s, i] * rs
-                for k in range(i + 1):
-                    A[i, k] += wj * J[s, k]
-        for i in range(P):
-            for k in range(i):
-                A[k, i] = A[i, k]
+        # Gauss–Newton system of the IRLS-weighted residual (weights w; w = 0 terms add nothing)
+        _normal_equations(J, w, y, m, A, g)
         accepted = False
         tcost = cost
         for tries in range(8):

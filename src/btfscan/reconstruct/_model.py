@@ -40,21 +40,80 @@ CLIP_LEVEL = 0.99
 # --------------------------------------------------------------------------- fused apply
 # One pass per block of texels over every target: the model's value, the residual's linear map and
 # the extrapolation bound (docs/model.md, "Bounded extrapolation"), each output written once. The
-# inner loops run over the block's texels, branch-free, so they vectorise.
+# inner loops run over the block's texels, branch-free and in float32 (the outputs' type: 8 lanes
+# a vector instruction), so they vectorise.
 
 #: 1/κ: how far a fit all half-vector neighbours confirm may exceed the lobe bound (docs/model.md).
 _INV_CONFIRM = 1.0 / CONFIRM_FRACTION
-#: Texels per block of :func:`_apply_fused` (its scratch, ≈ 6·S·K floats, stays in the L2 cache).
-_LANES = 32
+#: Texels per block of :func:`_apply_fused` (its scratch, ≈ 3·S·3·K + S·K float32: ≈ 1.2 MB for the
+#: rig's 240 samples, in the L2 and L3 caches; each target's outputs are written as one 1536-byte run).
+_LANES = 128
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
-    """At one direction pair, for the _LANES texels of a block (their constants C (25·K), row r at r·K):
-    W (7·K) = model RGB, diffuse + retro RGB, and the lobe's G·F/(F0·max(v·n, floor)), row by row.
+    """At one direction pair (float32 scalars), for the _LANES texels of a block (their constants C
+    (25·K) float32, row r at r·K): W (7·K) float32 = model RGB, diffuse + retro RGB, and the lobe's
+    G·F/(F0·max(v·n, floor)), row by row.
 
-    One array in, one out, constant offsets: the loop vectorises (rows of 2-d arrays would need
-    more run-time alias checks than the vectoriser makes)."""
+    One array in, one out, constant offsets, float32 throughout: the loop vectorises (rows of 2-d
+    arrays would need more run-time alias checks than the vectoriser makes). No value over- or
+    underflows: q ≥ 1 (h is a unit vector and α ≤ 1), the squared cosines are floored at 1e-30."""
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    two = np.float32(2.0)
+    four = np.float32(4.0)
+    tiny = np.float32(1e-30)
+    vmin = np.float32(1e-4)
+    vfloor = np.float32(_VN_FLOOR)
+    lv1 = lv - one
+    for i in range(_LANES):
+        nx = C[0 * _LANES + i]
+        ny = C[1 * _LANES + i]
+        nz = C[2 * _LANES + i]
+        ux = C[3 * _LANES + i]
+        uy = C[4 * _LANES + i]
+        uz = C[5 * _LANES + i]
+        wx = C[6 * _LANES + i]
+        wy = C[7 * _LANES + i]
+        wz = C[8 * _LANES + i]
+        ax2 = C[9 * _LANES + i]
+        ay2 = C[10 * _LANES + i]
+        ln = lx * nx + ly * ny + lz * nz
+        vn = vx * nx + vy * ny + vz * nz
+        hn = hx * nx + hy * ny + hz * nz
+        lnc = max(ln, zero)
+        z = one - lv1 * C[13 * _LANES + i]
+        b2 = lnc / (z * z)
+        hu = hx * ux + hy * uy + hz * uz
+        hw = hx * wx + hy * wy + hz * wz
+        q = hu * hu / ax2 + hw * hw / ay2 + hn * hn
+        lu = lx * ux + ly * uy + lz * uz
+        lw = lx * wx + ly * wy + lz * wz
+        vu = vx * ux + vy * uy + vz * uz
+        vw = vx * wx + vy * wy + vz * wz
+        a2l = (lu * lu * ax2 + lw * lw * ay2) / max(ln * ln, tiny)
+        a2v = (vu * vu * ax2 + vw * vw * ay2) / max(vn * vn, tiny)
+        gfr = two / (math.sqrt(one + a2l) + math.sqrt(one + a2v)) * (one + C[12 * _LANES + i] * f5)
+        front = (ln > zero) & (vn > vmin)  # not `and`: no branches, the loop vectorises
+        lobe = C[11 * _LANES + i] / (q * q) * gfr / (four * vn)
+        b1 = lobe if (front & (hn > zero)) else zero
+        W[6 * _LANES + i] = gfr / max(vn, vfloor) if front else zero
+        d0 = C[16 * _LANES + i] * lnc + C[22 * _LANES + i] * b2
+        d1 = C[17 * _LANES + i] * lnc + C[23 * _LANES + i] * b2
+        d2 = C[18 * _LANES + i] * lnc + C[24 * _LANES + i] * b2
+        W[3 * _LANES + i] = d0
+        W[4 * _LANES + i] = d1
+        W[5 * _LANES + i] = d2
+        W[0 * _LANES + i] = max(d0 + C[19 * _LANES + i] * b1, zero)
+        W[1 * _LANES + i] = max(d1 + C[20 * _LANES + i] * b1, zero)
+        W[2 * _LANES + i] = max(d2 + C[21 * _LANES + i] * b1, zero)
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _lanes64(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
+    """:func:`_lanes` in float64 (C, W and the direction float64): at the samples, where the residual,
+    the fit's R² and which samples confirm it are decided (once per sample, not per target)."""
     lv1 = lv - 1.0
     for i in range(_LANES):
         nx = C[0 * _LANES + i]
@@ -84,7 +143,7 @@ def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
         a2l = (lu * lu * ax2 + lw * lw * ay2) / max(ln * ln, 1e-300)
         a2v = (vu * vu * ax2 + vw * vw * ay2) / max(vn * vn, 1e-300)
         gfr = 2.0 / (math.sqrt(1.0 + a2l) + math.sqrt(1.0 + a2v)) * (1.0 + C[12 * _LANES + i] * f5)
-        front = (ln > 0.0) & (vn > 1e-4)  # not `and`: no branches, the loop vectorises
+        front = (ln > 0.0) & (vn > 1e-4)
         lobe = C[11 * _LANES + i] / (q * q) * gfr / (4.0 * vn)
         b1 = lobe if (front & (hn > 0.0)) else 0.0
         W[6 * _LANES + i] = gfr / max(vn, _VN_FLOOR) if front else 0.0
@@ -101,14 +160,33 @@ def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _row_sum(o, src, ptr, idx, dat, t):
-    """o (3·K) = Σ over the CSR row t of dat · src[idx] (src (S, 3·K)), float32."""
-    for i in range(3 * _LANES):
+    """o (M) = Σ over the CSR row t of dat · src[idx] (src (S, M) or a column range of one, dat float32).
+
+    Four entries of the row per pass over o: a quarter of the loads and stores of o. With src the
+    side-by-side residual and samples (S, 6·K), one pass gives both linear maps of a target."""
+    M = o.shape[0]
+    for i in range(M):
         o[i] = 0.0
-    for e in range(ptr[t], ptr[t + 1]):
-        s = idx[e]
-        w = np.float32(dat[e])
-        for i in range(3 * _LANES):
-            o[i] += w * src[s, i]
+    e = ptr[t]
+    end = ptr[t + 1]
+    while e + 4 <= end:
+        s0 = idx[e]
+        s1 = idx[e + 1]
+        s2 = idx[e + 2]
+        s3 = idx[e + 3]
+        w0 = dat[e]
+        w1 = dat[e + 1]
+        w2 = dat[e + 2]
+        w3 = dat[e + 3]
+        for i in range(M):
+            o[i] += (w0 * src[s0, i] + w1 * src[s1, i]) + (w2 * src[s2, i] + w3 * src[s3, i])
+        e += 4
+    while e < end:
+        s0 = idx[e]
+        w0 = dat[e]
+        for i in range(M):
+            o[i] += w0 * src[s0, i]
+        e += 1
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -118,52 +196,75 @@ def _neighbour_max(mx, nbad, qb, bad, ptr, idx, j):
         mx[i] = 0.0
     for i in range(_LANES):
         nbad[i] = 0.0
+    # two passes, one output array each: few alias checks, so both inner loops vectorise
     for e in range(ptr[j], ptr[j + 1]):
         s = idx[e]
         for i in range(_LANES):
             nbad[i] += bad[s, i]
+    for e in range(ptr[j], ptr[j + 1]):
+        s = idx[e]
         for i in range(3 * _LANES):
             v = qb[s, i]
             m = mx[i]
-            mx[i] = np.float32(0.5) * (v + m + abs(v - m))  # max(v, m) that vectorises (not a compare)
+            mx[i] = v if v > m else m  # a select: vectorises to a max
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _with_residual(o, W, kap):
     """o (3·K) = max(κ·model + o, 0): the model (rows 0–2 of W) plus its residual's map."""
+    zero = np.float32(0.0)
     for c in range(3):
         for i in range(_LANES):
-            o[c * _LANES + i] = max(np.float32(kap[i] * W[c * _LANES + i]) + o[c * _LANES + i], np.float32(0.0))
+            o[c * _LANES + i] = max(kap[i] * W[c * _LANES + i] + o[c * _LANES + i], zero)
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _model_only(o, W):
     for i in range(3 * _LANES):
-        o[i] = np.float32(W[i])
+        o[i] = W[i]
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
-def _lobe_bound(mx, W, nbad, some, o, values):
-    """mx (3·K) := B = diffuse + retro + max_s q_s · g (the lobe bound; g ÷ CONFIRM_FRACTION where
-    every neighbour confirms the fit); returns how many values of o exceed it (all of them if ``values``)."""
+def _lobe_bound(ub, mx, W, nbad, some, o, values):
+    """ub (3·K) := B = diffuse + retro + max_s q_s · g (the lobe bound, mx the max_s q_s; g ÷
+    CONFIRM_FRACTION where every neighbour confirms the fit); returns how many values of o exceed it
+    (all of them if ``values``)."""
     over = 0
+    inv = np.float32(_INV_CONFIRM)
+    one = np.float32(1.0)
     for c in range(3):
         for i in range(_LANES):
             # a fit every neighbour confirms may exceed the lobe bound by at most 1/κ (_bound's docstring)
             confirmed = (nbad[i] == 0.0) & (some > 0.0)
-            gi = W[6 * _LANES + i] * (_INV_CONFIRM if confirmed else 1.0)
-            b = np.float32(W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi)
-            mx[c * _LANES + i] = b
+            gi = W[6 * _LANES + i] * (inv if confirmed else one)
+            b = W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi
+            ub[c * _LANES + i] = b
             over += 1 if (values | (o[c * _LANES + i] > b)) else 0
     return over
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
-def _held(o, mx, a, nbad, some, values):
+def _bound_held(o, mx, W, nbad, some, a):
+    """o (3·K) := min(o, max(B, a)): :func:`_lobe_bound` and :func:`_held` in one pass, for a linear
+    value a already known."""
+    inv = np.float32(_INV_CONFIRM)
+    one = np.float32(1.0)
+    for c in range(3):
+        for i in range(_LANES):
+            confirmed = (nbad[i] == 0.0) & (some > 0.0)
+            gi = W[6 * _LANES + i] * (inv if confirmed else one)
+            b = W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi
+            u = max(b, a[c * _LANES + i])
+            ov = o[c * _LANES + i]
+            o[c * _LANES + i] = ov if ov <= u else u
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
+def _held(o, ub, a, values):
     """o (3·K) := min(o, max(B, linear value)) (``values``: that bound)."""
     for c in range(3):
         for i in range(_LANES):
-            u = max(mx[c * _LANES + i], a[c * _LANES + i])
+            u = max(ub[c * _LANES + i], a[c * _LANES + i])
             ov = o[c * _LANES + i]
             if values:
                 o[c * _LANES + i] = u
@@ -172,18 +273,22 @@ def _held(o, mx, a, nbad, some, values):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
-def _apply_fused(Fs, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_res, r2, bsel,
-                 nb_ptr, nb_idx, agreement, values, out):
+def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_res, r2, bsel,
+                 nb_ptr, nb_idx, nb_set, order, same, agreement, values, out):
     """out (T, N, 3) float32 of the ``model`` method for samples X (S, N, 3) (finite) and texel constants
-    Fs (25, N) of :func:`_texel_constants`.
+    Fs (25, N) of :func:`_texel_constants` (Fs32: the same in float32); gs (float64), gt (float32): the
+    direction geometry of samples and targets; the CSR data r_dat, b_dat float32.
 
     out = κ·model + R·(x − κ·model at the samples), ≥ 0, when ``use_res`` (else the model), κ the fit's
     R² when ``r2`` (else 1), R the residual's linear map (CSR r_*); then, at the targets with
     bsel[t] = j ≥ 0, out = min(out, U), U the bound of :mod:`btfscan.reconstruct._bound` (its lobe part
-    ÷ CONFIRM_FRACTION where the half-vector neighbours, nb_* CSR over j, all confirm the fit) with the linear value of the map b_*
-    (computed only where some texel of the block exceeds the lobe bound). ``values``: out = U there,
-    +inf at every other target. Parallel over blocks of _LANES texels; the per-target work runs
-    over the block's texels (rows of 3·K floats: channel-major, then texel), so it vectorises.
+    ÷ CONFIRM_FRACTION where the half-vector neighbours, nb_* CSR over j, all confirm the fit) with the
+    linear value of the map b_* (computed only where some texel of the block exceeds the lobe bound,
+    or together with the residual's where ``same``: b_* is R). ``values``: out = U there, +inf at
+    every other target. Targets are visited in ``order``, which keeps the rows j of one neighbour set
+    (nb_set[j]) together: its maxima are computed once. Parallel over blocks of _LANES texels; the
+    per-target work runs over the block's texels (rows of 3·K floats: channel-major, then texel), so it
+    vectorises.
     """
     S = X.shape[0]
     N = X.shape[1]
@@ -193,40 +298,45 @@ def _apply_fused(Fs, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_re
     for blk in nb.prange(n_blocks):
         n0 = blk * K
         k = min(K, N - n0)
-        xb = np.zeros((S, 3 * K), dtype=np.float32)
-        rb = np.zeros((S, 3 * K), dtype=np.float32)
+        # the residual (columns 0 … 3K−1) and the samples (3K … 6K−1) side by side: one row sum, both maps
+        rx = np.zeros((S, 6 * K), dtype=np.float32)
+        rb = rx[:, :3 * K]
+        xb = rx[:, 3 * K:]
         qb = np.zeros((S, 3 * K), dtype=np.float32)
         bad = np.zeros((S, K), dtype=np.float32)
-        C = np.empty(25 * K)
-        W = np.zeros(7 * K)
+        C = np.empty(25 * K, dtype=np.float32)
+        W = np.zeros(7 * K, dtype=np.float32)
+        C64 = np.empty(25 * K)
+        W64 = np.zeros(7 * K)
         for r in range(25):
             for i in range(K):
-                C[r * K + i] = Fs[r, n0 + min(i, k - 1)]  # the tail repeats the block's last texel
+                C64[r * K + i] = Fs[r, n0 + min(i, k - 1)]  # the tail repeats the block's last texel
+                C[r * K + i] = Fs32[r, n0 + min(i, k - 1)]
         for s in range(S):
             for i in range(k):
                 for c in range(3):
                     xb[s, c * K + i] = X[s, n0 + i, c]
         # ---- the model at the samples: residual, R², and what the bound needs of each sample
-        kap = np.ones(K)
+        kap = np.ones(K, dtype=np.float32)
         mean = np.zeros(3 * K)
         ss_res = np.zeros(K)
         ss_tot = np.zeros(K)
         for s in range(S):
             g = gs[s]
-            _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W)
+            _lanes64(C64, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W64)
             for i in range(K):
                 sa = 0.0
                 sm = 0.0
-                gi = W[6 * K + i]
+                gi = W64[6 * K + i]
                 for c in range(3):
                     xv = np.float64(xb[s, c * K + i])
-                    mv = np.float64(np.float32(W[c * K + i]))
+                    mv = np.float64(np.float32(W64[c * K + i]))
                     rb[s, c * K + i] = mv
                     ss_res[i] += (xv - mv) * (xv - mv)
                     mean[c * K + i] += xv
                     sa += abs(xv - mv)
                     sm += max(xv, mv)
-                    qb[s, c * K + i] = max(xv - W[(3 + c) * K + i], 0.0) / gi if gi > 1e-6 else 0.0
+                    qb[s, c * K + i] = max(xv - W64[(3 + c) * K + i], 0.0) / gi if gi > 1e-6 else 0.0
                 bad[s, i] = 0.0 if sa <= agreement * sm + 1e-3 else 1.0
         if use_res and r2:
             for s in range(S):
@@ -243,13 +353,17 @@ def _apply_fused(Fs, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_re
             for s in range(S):
                 for c in range(3):
                     for i in range(K):
-                        rb[s, c * K + i] = xb[s, c * K + i] - np.float32(kap[i]) * rb[s, c * K + i]
+                        rb[s, c * K + i] = xb[s, c * K + i] - kap[i] * rb[s, c * K + i]
         # ---- every target
-        o = np.zeros(3 * K, dtype=np.float32)
-        a = np.zeros(3 * K, dtype=np.float32)
+        oa = np.zeros(6 * K, dtype=np.float32)
+        o = oa[:3 * K]
+        a = oa[3 * K:]
         mx = np.zeros(3 * K, dtype=np.float32)
+        ub = np.zeros(3 * K, dtype=np.float32)
         nbad = np.zeros(K, dtype=np.float32)
-        for t in range(T):
+        cur = -1
+        for tt in range(T):
+            t = order[tt]
             j = bsel[t]
             if values and j < 0:
                 for i in range(k):
@@ -258,19 +372,28 @@ def _apply_fused(Fs, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_re
                 continue
             g = gt[t]
             _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W)
-            if use_res:
+            both = use_res and same and j >= 0
+            if both:
+                _row_sum(oa, rx, r_ptr, r_idx, r_dat, t)
+                _with_residual(o, W, kap)
+            elif use_res:
                 _row_sum(o, rb, r_ptr, r_idx, r_dat, t)
                 _with_residual(o, W, kap)
             else:
                 _model_only(o, W)
             if j >= 0:
-                _neighbour_max(mx, nbad, qb, bad, nb_ptr, nb_idx, j)
+                if nb_set[j] != cur:
+                    _neighbour_max(mx, nbad, qb, bad, nb_ptr, nb_idx, j)
+                    cur = nb_set[j]
                 some = np.float32(1.0) if nb_ptr[j + 1] > nb_ptr[j] else np.float32(0.0)
-                if _lobe_bound(mx, W, nbad, some, o, values):
+                if both:
+                    _bound_held(o, mx, W, nbad, some, a)
+                elif _lobe_bound(ub, mx, W, nbad, some, o, values):
                     _row_sum(a, xb, b_ptr, b_idx, b_dat, t)
+                    _held(o, ub, a, values)
                 else:
                     a[:] = 0.0
-                _held(o, mx, a, nbad, some, values)
+                    _held(o, ub, a, values)
             for i in range(k):
                 for c in range(3):
                     out[t, n0 + i, c] = o[c * K + i]
@@ -374,27 +497,33 @@ class ModelPrepared(Prepared):
         F = np.empty((n, 25))
         _texel_constants(np.ascontiguousarray(params, dtype=np.float64), F)
         out = np.empty((self.n_targets, n, 3), dtype=np.float32)
+        b = self.bound
         if self._geo is None:
             m = self.residual.matrix.tocsr() if isinstance(self.residual, LinearPrepared) else None
-            self._geo = (direction_geometry(self.slice_directions), direction_geometry(self.target_directions),
-                         None if m is None else (m.indptr.astype(np.int64), m.indices.astype(np.int64),
-                                                 m.data.astype(np.float64)))
-        gs, gt, r = self._geo
+            f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+            r = None if m is None else (m.indptr.astype(np.int64), m.indices.astype(np.int64), f32(m.data))
+            # the bound's linear map is the residual's: both row sums in one pass
+            same = (r is not None and b is not None and np.array_equal(r[0], b.m_ptr)
+                    and np.array_equal(r[1], b.m_idx) and np.array_equal(r[2], b.m_dat))
+            self._geo = (direction_geometry(self.slice_directions), f32(direction_geometry(self.target_directions)),
+                         r, same)
+        gs, gt, r, same = self._geo
         none_i = np.zeros(1, dtype=np.int64)
-        none_f = np.zeros(0)
+        none_f = np.zeros(0, dtype=np.float32)
         use_res = r is not None and not values
         if not use_res:
             r = (np.zeros(self.n_targets + 1, dtype=np.int64), none_i[:0], none_f)
-        b = self.bound
         if b is not None:
-            lb, bsel, nb_ptr, nb_idx = (b.m_ptr, b.m_idx, b.m_dat), b.bsel, b.nb_ptr, b.nb_idx
+            lb = (b.m_ptr, b.m_idx, b.m_dat)
+            bsel, nb_ptr, nb_idx, nb_set, order = b.bsel, b.nb_ptr, b.nb_idx, b.nb_set, b.order
             agreement = b.agreement
         else:
             lb, bsel, nb_ptr, nb_idx = r, np.full(self.n_targets, -1, dtype=np.int64), none_i, none_i[:0]
+            nb_set, order = none_i[:0], np.arange(self.n_targets, dtype=np.int64)
             agreement = 0.0
         if n:
-            _apply_fused(np.ascontiguousarray(F.T), xs, gs, gt, *r, *lb, use_res, self.shrink == "r2",
-                         bsel, nb_ptr, nb_idx, agreement, values, out)
+            _apply_fused(np.ascontiguousarray(F.T), np.ascontiguousarray(F.T, dtype=np.float32), xs, gs, gt, *r, *lb, use_res,
+                         self.shrink == "r2", bsel, nb_ptr, nb_idx, nb_set, order, same and use_res, agreement, values, out)
         return out.reshape((self.n_targets,) + x.shape[1:])
 
     def apply(self, block: Any) -> NDArray[np.float32]:

@@ -111,30 +111,51 @@ def _nnls3(G, r, yy, c):
 def _solve_linear(B, y, w, c, G, r):
     """Weighted NNLS of y ≈ cᵀB (weights w); fills c; uses scratch G (3,3), r (3)."""
     S = y.shape[0]
-    for i in range(3):
-        r[i] = 0.0
-        for j in range(3):
-            G[i, j] = 0.0
+    B0 = B[0]
+    B1 = B[1]
+    B2 = B[2]
+    g00 = 0.0
+    g01 = 0.0
+    g02 = 0.0
+    g11 = 0.0
+    g12 = 0.0
+    g22 = 0.0
+    r0 = 0.0
+    r1 = 0.0
+    r2 = 0.0
     yy = 0.0
-    for s in range(S):  # no skip of w = 0 (those terms add 0): without a branch the sums vectorise
+    # local sums (no stores in the loop), no skip of w = 0 (those terms add 0): the loop vectorises
+    for s in range(S):
         ws = w[s]
-        b0 = B[0, s]
-        b1 = B[1, s]
-        b2 = B[2, s]
+        b0 = B0[s]
+        b1 = B1[s]
+        b2 = B2[s]
         ys = y[s]
-        G[0, 0] += ws * b0 * b0
-        G[0, 1] += ws * b0 * b1
-        G[0, 2] += ws * b0 * b2
-        G[1, 1] += ws * b1 * b1
-        G[1, 2] += ws * b1 * b2
-        G[2, 2] += ws * b2 * b2
-        r[0] += ws * b0 * ys
-        r[1] += ws * b1 * ys
-        r[2] += ws * b2 * ys
+        wb0 = ws * b0
+        wb1 = ws * b1
+        wb2 = ws * b2
+        g00 += wb0 * b0
+        g01 += wb0 * b1
+        g02 += wb0 * b2
+        g11 += wb1 * b1
+        g12 += wb1 * b2
+        g22 += wb2 * b2
+        r0 += wb0 * ys
+        r1 += wb1 * ys
+        r2 += wb2 * ys
         yy += ws * ys * ys
-    G[1, 0] = G[0, 1]
-    G[2, 0] = G[0, 2]
-    G[2, 1] = G[1, 2]
+    G[0, 0] = g00
+    G[0, 1] = g01
+    G[0, 2] = g02
+    G[1, 1] = g11
+    G[1, 2] = g12
+    G[2, 2] = g22
+    G[1, 0] = g01
+    G[2, 0] = g02
+    G[2, 1] = g12
+    r[0] = r0
+    r[1] = r1
+    r[2] = r2
     _nnls3(G, r, yy, c)
 
 

@@ -168,9 +168,11 @@ def _basis(th, geo, B):
         lw = lx * wx + ly * wy + lz * wz
         vu = vx * ux + vy * uy + vz * uz
         vw = vx * wx + vy * wy + vz * wz
-        a2l = (lu * lu * ax2 + lw * lw * ay2) / (lns * lns)
-        a2v = (vu * vu * ax2 + vw * vw * ay2) / (vns * vns)
-        spec = dnorm * (1.0 + kf * gf5[s]) / (q * q * vns * 0.5 * (math.sqrt(1.0 + a2l) + math.sqrt(1.0 + a2v)))
+        # G/(4 v·n) with G = 2 / (√(1 + a²(l)) + √(1 + a²(v))), a²(l) = (…)/(l·n)²: written with
+        # sl = (l·n)·√(1 + a²(l)), sv = (v·n)·√(1 + a²(v)), one division instead of three
+        sl = math.sqrt(lns * lns + (lu * lu * ax2 + lw * lw * ay2))
+        sv = math.sqrt(vns * vns + (vu * vu * ax2 + vw * vw * ay2))
+        spec = 2.0 * dnorm * (1.0 + kf * gf5[s]) * lns / (q * q * (vns * sl + lns * sv))
         ok = (ln > 0.0) & (vn > 1e-4) & (hn > 0.0)  # not `and`: no branches, the loop vectorises
         B0[s] = lnc
         B1[s] = spec if ok else 0.0

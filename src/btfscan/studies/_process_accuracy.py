@@ -217,7 +217,8 @@ def write_docs_table(docs: str | os.PathLike, name: str, result: dict, *, comman
 
 
 def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, work_dir: str | os.PathLike, *,
-               method: str = "additive", texels: str = "area", progress: bool = False) -> dict:
+               method: str = "additive", methods: tuple[str, ...] = (), texels: str = "area",
+               progress: bool = False) -> dict:
     """PSNR of the BTF reconstructed from ``process(simulate(M))`` and from ``sparse(M)``, both
     against M's reference BTF at the capture's reference size (target: within 1.5 dB).
 
@@ -242,9 +243,17 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
       compensation, the direction labels' errors), the rig's own directions being equal on both
       sides; ``psnr_rig_loss_db`` = ``psnr_sparse_db`` − ``psnr_sparse_rig_db``; ``image_rel_rms_rig``
       is the processed texels' RMS difference from this rig's ideal ones relative to their mean
-      (before the reconstruction, which amplifies it more the closer the measured elevations lie
-      together). Only for a slice set that records its frames (``frame_index``, as ``btfscan
+      (before the reconstruction, which with the slice methods amplifies it more the closer the
+      measured elevations lie together; ``docs/lights.md``). Only for a slice set that records its frames (``frame_index``, as ``btfscan
       process`` writes).
+
+    ``methods``: further reconstruction methods (``btfscan.reconstruct``) run on the same three
+    inputs (processed texels, both sparse paths); their scores are under ``by_method[m]`` with
+    the same keys (``psnr_*_db``, ``psnr_gap_db``, ``psnr_gap_rig_db``, ``psnr_rig_loss_db``),
+    ``method``'s among them. The slice methods extrapolate each texel beyond the measured
+    elevations along a straight line, ``model`` with a fitted reflectance model
+    (``docs/reconstruction.md``), so the two weigh the rig's elevations differently
+    (``docs/lights.md``).
     """
     import tomllib
 
@@ -300,15 +309,21 @@ def end_to_end(capture_dir: str | os.PathLike, slices_path: str | os.PathLike, w
         paths["sparse_rig"] = write_imageset(work / "sparse-rig.zarr", rig_imgs, ideal, kind="slices",
                                              sampling="slices", slice_index=ds.slice_index, slices=ds.slices,
                                              pixel_pitch_mm=pitch, dtype="float32", overwrite=True)
-    out = {}
-    for name, src in paths.items():
-        btf = reconstruct(src, work / f"btf-{name}.zarr", method=method, progress=progress, overwrite=True)
-        r = evaluate(ref_path, btf, progress=progress)
-        out[f"psnr_{name}_db"] = float(r["psnr_db"])
-    out["psnr_gap_db"] = out["psnr_sparse_db"] - out["psnr_process_db"]
+    by_method = {}
+    for m in dict.fromkeys((method, *methods)):
+        sc = {}
+        for name, src in paths.items():
+            btf = reconstruct(src, work / f"btf-{name}.zarr", method=m, progress=progress, overwrite=True)
+            sc[f"psnr_{name}_db"] = float(evaluate(ref_path, btf, progress=progress)["psnr_db"])
+        sc["psnr_gap_db"] = sc["psnr_sparse_db"] - sc["psnr_process_db"]
+        if ideal is not None:
+            sc["psnr_gap_rig_db"] = sc["psnr_sparse_rig_db"] - sc["psnr_process_db"]
+            sc["psnr_rig_loss_db"] = sc["psnr_sparse_db"] - sc["psnr_sparse_rig_db"]
+        by_method[m] = sc
+    out = dict(by_method[method])
+    if methods:
+        out["by_method"] = by_method
     if ideal is not None:
-        out["psnr_gap_rig_db"] = out["psnr_sparse_rig_db"] - out["psnr_process_db"]
-        out["psnr_rig_loss_db"] = out["psnr_sparse_db"] - out["psnr_sparse_rig_db"]
         # the same comparison before any reconstruction: the processed texels against the ideal ones
         diff = np.asarray(imgs, np.float64) - np.asarray(rig_imgs, np.float64)
         out["image_rel_rms_rig"] = float(np.sqrt(np.mean(diff ** 2)) / np.mean(rig_imgs))

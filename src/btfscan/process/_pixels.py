@@ -1,0 +1,104 @@
+"""A decoded frame converted to RGB only where a stage reads it (paper §IV-C; ``docs/processing.md``).
+
+The register stage reads a frame in three places: the sample crop's window (the warp), the
+pixels around the black reference points and the chart points (their samples), and, for a
+frame averaged into a grid image, the border's neighbourhood (its pose). Together that is a
+small part of a 720p frame; :class:`FramePixels` converts the decoder's YCbCr samples
+(:func:`~btfscan.process._video.frame_rgb`'s arithmetic, pixel for pixel) of just those
+pixels, so that every value read is the value of the whole converted frame.
+
+>>> import av
+>>> fr = av.VideoFrame.from_ndarray(np.arange(48 * 3, dtype=np.uint8).reshape(4, 12, 3),
+...                                 format="rgb24").reformat(format="yuv420p")
+>>> from btfscan.process._video import VideoColour, frame_rgb
+>>> c = VideoColour("full", "bt601")
+>>> px, full = FramePixels(fr, c), frame_rgb(fr, c)
+>>> bool(np.array_equal(px.region(3, 1, 9, 4), full[1:4, 3:9]))
+True
+>>> bool(np.array_equal(px.pixels(np.array([0, 3]), np.array([11, 5])), full[[0, 3], [11, 5]]))
+True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from btfscan._errors import BtfscanError
+from btfscan.process._video import _PLANAR, StoredFrame, _plane, _yuv_to_rgb, frame_rgb
+
+
+class FramePixels:
+    """One decoded frame (a PyAV frame, a kept :class:`~btfscan.process._video.StoredFrame` or an
+    upright RGB array) read as upright 8-bit RGB through ``colour`` (a
+    :class:`~btfscan.process.VideoColour`) and ``rotation``: :meth:`region` and :meth:`pixels`
+    convert only what they return (a kept frame's pixels beyond its region through
+    :meth:`full`); :meth:`full` the whole frame (once). ``label`` names the frame in the error
+    raised when it cannot be converted."""
+
+    __slots__ = ("frame", "colour", "rotation", "label", "shape", "_full", "_planes", "_coef")
+
+    def __init__(self, frame, colour, *, rotation: int = 0, label: str = "frame"):
+        self.frame, self.colour, self.rotation, self.label = frame, colour, int(rotation) % 360, label
+        self._full: NDArray[np.uint8] | None = None
+        self._planes = None
+        self._coef = None
+        if isinstance(frame, np.ndarray):
+            self._full = frame
+            self.shape = frame.shape
+            return
+        h, w = int(frame.height), int(frame.width)
+        self.shape = (w, h, 3) if self.rotation in (90, 270) else (h, w, 3)
+        if self.rotation == 0:
+            if isinstance(frame, StoredFrame):
+                if frame.format_name in _PLANAR:
+                    sx, sy = _PLANAR[frame.format_name]
+                    self._planes = (frame.Y, frame.U, frame.V, sx, sy, frame.x0, frame.y0)
+            elif frame.format.name in _PLANAR:
+                sx, sy = _PLANAR[frame.format.name]
+                ch, cw = -(-h // sy), -(-w // sx)
+                self._planes = (_plane(frame, 0, h, w), _plane(frame, 1, ch, cw), _plane(frame, 2, ch, cw), sx, sy,
+                                0, 0)
+        if self._planes is not None:
+            self._coef = colour.coefficients()
+
+    def full(self) -> NDArray[np.uint8]:
+        """The whole frame (H, W, 3), as :func:`~btfscan.process._video.frame_rgb` gives it."""
+        if self._full is None:
+            try:
+                self._full = frame_rgb(self.frame, self.colour, rotation=self.rotation)
+            except Exception as exc:
+                raise BtfscanError(f"{self.label} unreadable ({type(exc).__name__}: {exc})") from None
+        return self._full
+
+    def region(self, x0: int, y0: int, x1: int, y1: int) -> NDArray[np.uint8]:
+        """``full()[y0:y1, x0:x1]`` (a box inside the frame), converting only its pixels."""
+        if self._planes is None:
+            return self.full()[y0:y1, x0:x1]
+        Y, U, V, sx, sy, ox, oy = self._planes
+        if x0 < ox or y0 < oy or x1 > ox + Y.shape[1] or y1 > oy + Y.shape[0]:
+            return self.full()[y0:y1, x0:x1]  # beyond a kept frame's region: as frame_rgb fills it
+        # from the chroma block that holds its first pixel: the same samples for every pixel
+        ax0, ay0 = (x0 - ox) // sx * sx, (y0 - oy) // sy * sy
+        bx1, by1 = x1 - ox, y1 - oy
+        tmp = np.empty((max(0, by1 - ay0), max(0, bx1 - ax0), 3), np.uint8)
+        cs = (slice(ay0 // sy, -(-by1 // sy)), slice(ax0 // sx, -(-bx1 // sx)))
+        _yuv_to_rgb(Y[ay0:by1, ax0:bx1], U[cs], V[cs], sx, sy, self._coef, tmp)
+        return tmp[y0 - oy - ay0:, x0 - ox - ax0:]
+
+    def pixels(self, ys: NDArray, xs: NDArray) -> NDArray[np.uint8]:
+        """``full()[ys, xs]`` (N, 3) of integer pixel coordinates inside the frame."""
+        if self._planes is None:
+            return self.full()[ys, xs]
+        Y, U, V, sx, sy, ox, oy = self._planes
+        ys, xs = np.asarray(ys, np.int64) - oy, np.asarray(xs, np.int64) - ox
+        if len(ys) and (ys.min() < 0 or xs.min() < 0 or ys.max() >= Y.shape[0] or xs.max() >= Y.shape[1]):
+            return self.full()[ys + oy, xs + ox]  # beyond a kept frame's region: as frame_rgb fills it
+        return _convert_samples(Y, U, V, ys, xs, sx, sy, self._coef)
+
+
+def _convert_samples(Y, U, V, ys, xs, sx, sy, coef) -> NDArray[np.uint8]:
+    cy, cx = ys // sy, xs // sx
+    out = np.empty((1, len(ys), 3), np.uint8)
+    _yuv_to_rgb(Y[ys, xs][None], U[cy, cx][None], V[cy, cx][None], 1, 1, coef, out)
+    return out[0]
