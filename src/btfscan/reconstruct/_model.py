@@ -48,24 +48,24 @@ _INV_CONFIRM = 1.0 / CONFIRM_FRACTION
 #: Texels per block of :func:`_apply_fused` (its scratch, ≈ 3·S·3·K + S·K float32: ≈ 1.2 MB for the
 #: rig's 240 samples, in the L2 and L3 caches; each target's outputs are written as one 1536-byte run).
 _LANES = 128
+#: :func:`_lanes`' constants (0, 1, 2, 4, the floor of squared cosines, v·n's front limit, v·n's
+#: floor) in its two precisions: float32 at the targets, float64 at the samples.
+_K32 = np.array([0.0, 1.0, 2.0, 4.0, 1e-30, 1e-4, _VN_FLOOR], dtype=np.float32)
+_K64 = np.array([0.0, 1.0, 2.0, 4.0, 1e-300, 1e-4, _VN_FLOOR])
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
-def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
-    """At one direction pair (float32 scalars), for the _LANES texels of a block (their constants C
-    (25·K) float32, row r at r·K): W (7·K) float32 = model RGB, diffuse + retro RGB, and the lobe's
-    G·F/(F0·max(v·n, floor)), row by row.
+def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W, K):
+    """At one direction pair, for the _LANES texels of a block (their constants C (25·K), row r at
+    r·K): W (7·K) = model RGB, diffuse + retro RGB, and the lobe's G·F/(F0·max(v·n, floor)), row by
+    row, in the precision of C, W, the direction and the constants K (``_K32`` or ``_K64``): float32 at
+    the targets (8 lanes a vector instruction), float64 at the samples, where the residual, the fit's
+    R² and which samples confirm the fit are decided.
 
-    One array in, one out, constant offsets, float32 throughout: the loop vectorises (rows of 2-d
-    arrays would need more run-time alias checks than the vectoriser makes). No value over- or
-    underflows: q ≥ 1 (h is a unit vector and α ≤ 1), the squared cosines are floored at 1e-30."""
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
-    two = np.float32(2.0)
-    four = np.float32(4.0)
-    tiny = np.float32(1e-30)
-    vmin = np.float32(1e-4)
-    vfloor = np.float32(_VN_FLOOR)
+    One array in, one out, constant offsets, one precision throughout: the loop vectorises (rows of
+    2-d arrays would need more run-time alias checks than the vectoriser makes). No value over- or
+    underflows: q ≥ 1 (h is a unit vector and α ≤ 1), the squared cosines are floored (K[4])."""
+    zero, one, two, four, tiny, vmin, vfloor = K[0], K[1], K[2], K[3], K[4], K[5], K[6]
     lv1 = lv - one
     for i in range(_LANES):
         nx = C[0 * _LANES + i]
@@ -108,54 +108,6 @@ def _lanes(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
         W[0 * _LANES + i] = max(d0 + C[19 * _LANES + i] * b1, zero)
         W[1 * _LANES + i] = max(d1 + C[20 * _LANES + i] * b1, zero)
         W[2 * _LANES + i] = max(d2 + C[21 * _LANES + i] * b1, zero)
-
-
-@nb.njit(cache=True, fastmath=True, error_model="numpy")
-def _lanes64(C, lx, ly, lz, vx, vy, vz, hx, hy, hz, lv, f5, W):
-    """:func:`_lanes` in float64 (C, W and the direction float64): at the samples, where the residual,
-    the fit's R² and which samples confirm it are decided (once per sample, not per target)."""
-    lv1 = lv - 1.0
-    for i in range(_LANES):
-        nx = C[0 * _LANES + i]
-        ny = C[1 * _LANES + i]
-        nz = C[2 * _LANES + i]
-        ux = C[3 * _LANES + i]
-        uy = C[4 * _LANES + i]
-        uz = C[5 * _LANES + i]
-        wx = C[6 * _LANES + i]
-        wy = C[7 * _LANES + i]
-        wz = C[8 * _LANES + i]
-        ax2 = C[9 * _LANES + i]
-        ay2 = C[10 * _LANES + i]
-        ln = lx * nx + ly * ny + lz * nz
-        vn = vx * nx + vy * ny + vz * nz
-        hn = hx * nx + hy * ny + hz * nz
-        lnc = max(ln, 0.0)
-        z = 1.0 - lv1 * C[13 * _LANES + i]
-        b2 = lnc / (z * z)
-        hu = hx * ux + hy * uy + hz * uz
-        hw = hx * wx + hy * wy + hz * wz
-        q = hu * hu / ax2 + hw * hw / ay2 + hn * hn
-        lu = lx * ux + ly * uy + lz * uz
-        lw = lx * wx + ly * wy + lz * wz
-        vu = vx * ux + vy * uy + vz * uz
-        vw = vx * wx + vy * wy + vz * wz
-        a2l = (lu * lu * ax2 + lw * lw * ay2) / max(ln * ln, 1e-300)
-        a2v = (vu * vu * ax2 + vw * vw * ay2) / max(vn * vn, 1e-300)
-        gfr = 2.0 / (math.sqrt(1.0 + a2l) + math.sqrt(1.0 + a2v)) * (1.0 + C[12 * _LANES + i] * f5)
-        front = (ln > 0.0) & (vn > 1e-4)
-        lobe = C[11 * _LANES + i] / (q * q) * gfr / (4.0 * vn)
-        b1 = lobe if (front & (hn > 0.0)) else 0.0
-        W[6 * _LANES + i] = gfr / max(vn, _VN_FLOOR) if front else 0.0
-        d0 = C[16 * _LANES + i] * lnc + C[22 * _LANES + i] * b2
-        d1 = C[17 * _LANES + i] * lnc + C[23 * _LANES + i] * b2
-        d2 = C[18 * _LANES + i] * lnc + C[24 * _LANES + i] * b2
-        W[3 * _LANES + i] = d0
-        W[4 * _LANES + i] = d1
-        W[5 * _LANES + i] = d2
-        W[0 * _LANES + i] = max(d0 + C[19 * _LANES + i] * b1, 0.0)
-        W[1 * _LANES + i] = max(d1 + C[20 * _LANES + i] * b1, 0.0)
-        W[2 * _LANES + i] = max(d2 + C[21 * _LANES + i] * b1, 0.0)
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -323,7 +275,7 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
         ss_tot = np.zeros(K)
         for s in range(S):
             g = gs[s]
-            _lanes64(C64, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W64)
+            _lanes(C64, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W64, _K64)
             for i in range(K):
                 sa = 0.0
                 sm = 0.0
@@ -371,7 +323,7 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
                         out[t, n0 + i, c] = np.inf
                 continue
             g = gt[t]
-            _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W)
+            _lanes(C, g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], W, _K32)
             both = use_res and same and j >= 0
             if both:
                 _row_sum(oa, rx, r_ptr, r_idx, r_dat, t)
