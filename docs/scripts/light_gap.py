@@ -26,7 +26,7 @@ seed added to both; reconstructed and scored as ``end_to_end`` does. The loss di
 ``<!-- light-gap:start -->`` and ``<!-- light-gap:end -->``.
 
 Uses the public API only. Captures run one at a time (the machine is shared); a capture took
-2–4 minutes on two cores shared under a load average of ≈ 12 (simulate ≈ 25 s, process 35–45 s,
+2–4 minutes on two cores shared under a load average of ≈ 12 (≈ 40 s idle; simulate ≈ 25 s, process 35–45 s,
 the end-to-end comparison with both methods 60–75 s, the area reference written once a pair),
 ``amplify`` 30–70 s a pair.
 """
