@@ -223,13 +223,22 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
     with create_imageset(out, directions=dirs, height=n_px, width=n_px, kind="slices", sampling="slices",
                          dtype=settings.dtype, pixel_pitch_mm=pitch_mm, provenance=prov, slice_index=sidx,
                          slices=inputs.specs, overwrite=overwrite) as w:
-        start = 0
-        for r in slices:
-            img = corrected_images(r, colour)
+        starts = np.cumsum([0] + [len(r.images) for r in slices])
+
+        def finished(i: int) -> np.ndarray:  # slice i's images as written
+            img = corrected_images(slices[i], colour)
             if flat.coefficients is not None:
-                img *= flat.field(start, start + len(img))
-            w.write(start, img)
-            start += len(img)
+                img *= flat.field(starts[i], starts[i + 1])
+            return img
+
+        # the next slice's images computed while this one's are compressed and written
+        with ThreadPoolExecutor(1, thread_name_prefix="btfscan-write") as ahead:
+            job = ahead.submit(finished, 0) if slices else None
+            for i in range(len(slices)):
+                img = job.result()
+                job = ahead.submit(finished, i + 1) if i + 1 < len(slices) else None
+                w.write(int(starts[i]), img)
+                del img
         if flat.coefficients is not None:  # log-surface coefficients (flat_field): a user can undo or inspect them
             w.add_array("flat_field", flat.coefficients.astype(np.float32))
         w.add_array("frame_index", np.concatenate([r.frames for r in slices]).astype(np.int32))
@@ -250,6 +259,14 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
 
 #: what a worker returns of a RegisteredSlice (all but its selection)
 _SLICE_FIELDS = [f.name for f in fields(RegisteredSlice) if f.name != "selection"]
+
+
+def _lights_beside_scan(inputs: CaptureInputs, cam: CameraModel, cache: StageCache):
+    """:func:`light_stage`, then the import the colour stage's ΔE2000 needs (≈ 1 s)."""
+    out = light_stage(inputs, cam, cache)
+    import colour  # noqa: F401
+
+    return out
 
 
 def _default_workers() -> int:
@@ -298,11 +315,16 @@ def process_capture(
     with timer.stage("calibrate"):
         cam = calibrate_stage(inputs, cache, progress=progress)
         und = Undistorter(cam)
-    with timer.stage("lights"):  # the LEDs' directions from the light calibration recording (docs/lights.md)
-        lights, light_warnings = light_stage(inputs, cam, cache)
-    # scan + select per slice (slices in parallel: decoding and OpenCV release the GIL)
-    selections = per_slice(partial(select_stage, rig=inputs.rig, cam=cam, und=und, layout=inputs.layout,
-                                   cache=cache, settings=settings), inputs.entries, desc="slices: scan+select")
+    # The LEDs' directions from the light calibration recording (docs/lights.md) on a thread beside
+    # the scan + select, which needs neither them nor the colour stage's colour-science import
+    # (both mostly single-threaded: the slices' decoding leaves room for them).
+    with ThreadPoolExecutor(1, thread_name_prefix="btfscan-lights") as side:
+        lights_job = side.submit(_lights_beside_scan, inputs, cam, cache)
+        # scan + select per slice (slices in parallel: decoding and OpenCV release the GIL)
+        selections = per_slice(partial(select_stage, rig=inputs.rig, cam=cam, und=und, layout=inputs.layout,
+                                       cache=cache, settings=settings), inputs.entries, desc="slices: scan+select")
+        with timer.stage("lights"):  # what the light stage adds after the scan
+            lights, light_warnings = lights_job.result()
     with timer.stage("plane"):
         plane = plane_stage(inputs, selections, cam, cache, settings)
     for s in selections:  # the frames kept for the plane fit; the bright and specular ones stay
