@@ -65,6 +65,22 @@ def _rotated_pose(rvec, tvec, dphi_deg: float) -> tuple[np.ndarray, np.ndarray]:
     return rv.ravel(), np.asarray(tvec, np.float64)
 
 
+def border_window(near, layout, cam, und) -> tuple[np.ndarray, int, int, int, int] | None:
+    """Where to search the border of a frame whose pose is near a measured one: ``near`` (rvec, tvec,
+    Δφ), the pose of a frame Δφ of azimuth away. Returns the measured frame's outer corners moved by
+    the rotation (relative to the window) and the window x0, y0, x1, y1 (24 px around them), or None
+    where it leaves the frame."""
+    rv, tv = _rotated_pose(*near)
+    hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
+    hint = hint.reshape(4, 2)
+    pad = 24
+    x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
+    x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
+    if x1 > und.camera.width or y1 > und.camera.height:
+        return None
+    return hint - [x0, y0], x0, y0, x1, y1
+
+
 def frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None) -> FrameGeometry | str:
     """Border, pose and camera azimuth of frame ``k`` (or the reason it failed). ``predict(frame)``,
     the azimuth expected from the arm's rotation, settles an ambiguous orientation dot. ``near``:
@@ -72,20 +88,15 @@ def frame_geometry(img, k: int, cam, und, layout, label, predict=None, near=None
     seed a faster search (the full search runs if they miss)."""
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     det = None
-    if near is not None:  # undistort and search only the border's neighbourhood
-        rv, tv = _rotated_pose(*near)
-        hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
-        hint = hint.reshape(4, 2)
-        pad = 24
-        x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
-        x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
-        if x1 <= und.camera.width and y1 <= und.camera.height:
-            roi = und.region(gray, x0, y0, x1, y1)
-            try:
-                d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
-                det = replace(d, corners=d.corners + [x0, y0])
-            except BtfscanError:
-                det = None
+    win = None if near is None else border_window(near, layout, cam, und)
+    if win is not None:  # undistort and search only the border's neighbourhood
+        hint, x0, y0, x1, y1 = win
+        roi = und.region(gray, x0, y0, x1, y1)
+        try:
+            d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint)
+            det = replace(d, corners=d.corners + [x0, y0])
+        except BtfscanError:
+            det = None
     try:
         if det is None:
             det = detect_border(und(gray), layout, cam.K, label=f"{label} frame {k}",

@@ -39,7 +39,7 @@ from btfscan.process._register import (
     texel_grid_mm,
     warp,
 )
-from btfscan.process._select import FrameGeometry, SliceSelection, _rotated_pose, frame_geometry
+from btfscan.process._select import FrameGeometry, SliceSelection, border_window, frame_geometry
 from btfscan.process._settings import SLICE_KEYS, WARP_INTERPOLATION, WINDOW_KEYS, ProcessSettings
 from btfscan.process._stages import CaptureInputs, PlaneFit
 
@@ -222,17 +222,13 @@ def _neighbour_geometry(px: FramePixels, k: int, cam: CameraModel, und: Undistor
     """:func:`~btfscan.process._select.frame_geometry` of frame ``k`` seeded by the pose ``near``
     (rvec, tvec, Δφ) of a measured frame: the border searched in its neighbourhood, of which only
     the pixels the undistortion reads are converted; the whole frame searched if it misses."""
-    rv, tv = _rotated_pose(*near)
-    hint, _ = cv2.projectPoints(layout.outer_corners(), rv, tv, cam.K, None)
-    hint = hint.reshape(4, 2)
-    pad = 24
-    x0, y0 = (max(0, int(v) - pad) for v in hint.min(axis=0))
-    x1, y1 = int(hint[:, 0].max()) + pad, int(hint[:, 1].max()) + pad
-    if x1 <= und.camera.width and y1 <= und.camera.height:
+    win = border_window(near, layout, cam, und)
+    if win is not None:
+        hint, x0, y0, x1, y1 = win
         roi = und.region_from(lambda a, b, c, d: cv2.cvtColor(px.region(a, b, c, d), cv2.COLOR_RGB2GRAY),
                               x0, y0, x1, y1)
         try:
-            d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint - [x0, y0])
+            d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint)
         except BtfscanError:
             d = None
         if d is not None:
