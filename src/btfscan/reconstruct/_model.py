@@ -176,20 +176,24 @@ def _model_only(o, W):
         o[i] = W[i]
 
 
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _bound_at(mx, W, nbad, some, c, i):
+    """B of channel c, lane i = diffuse + retro + max_s q_s · g (the lobe bound, mx the max_s q_s;
+    g ÷ CONFIRM_FRACTION where every neighbour confirms the fit: such a fit may exceed the lobe
+    bound by at most 1/κ, see :mod:`btfscan.reconstruct._bound`)."""
+    confirmed = (nbad[i] == 0.0) & (some > 0.0)
+    gi = W[6 * _LANES + i] * (np.float32(_INV_CONFIRM) if confirmed else np.float32(1.0))
+    return W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi
+
+
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _lobe_bound(ub, mx, W, nbad, some, o, values):
-    """ub (3·K) := B = diffuse + retro + max_s q_s · g (the lobe bound, mx the max_s q_s; g ÷
-    CONFIRM_FRACTION where every neighbour confirms the fit); returns how many values of o exceed it
-    (all of them if ``values``)."""
+    """ub (3·K) := B (:func:`_bound_at`); returns how many values of o exceed it (all of them if
+    ``values``)."""
     over = 0
-    inv = np.float32(_INV_CONFIRM)
-    one = np.float32(1.0)
     for c in range(3):
         for i in range(_LANES):
-            # a fit every neighbour confirms may exceed the lobe bound by at most 1/κ (_bound's docstring)
-            confirmed = (nbad[i] == 0.0) & (some > 0.0)
-            gi = W[6 * _LANES + i] * (inv if confirmed else one)
-            b = W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi
+            b = _bound_at(mx, W, nbad, some, c, i)
             ub[c * _LANES + i] = b
             over += 1 if (values | (o[c * _LANES + i] > b)) else 0
     return over
@@ -199,14 +203,9 @@ def _lobe_bound(ub, mx, W, nbad, some, o, values):
 def _bound_held(o, mx, W, nbad, some, a):
     """o (3·K) := min(o, max(B, a)): :func:`_lobe_bound` and :func:`_held` in one pass, for a linear
     value a already known."""
-    inv = np.float32(_INV_CONFIRM)
-    one = np.float32(1.0)
     for c in range(3):
         for i in range(_LANES):
-            confirmed = (nbad[i] == 0.0) & (some > 0.0)
-            gi = W[6 * _LANES + i] * (inv if confirmed else one)
-            b = W[(3 + c) * _LANES + i] + mx[c * _LANES + i] * gi
-            u = max(b, a[c * _LANES + i])
+            u = max(_bound_at(mx, W, nbad, some, c, i), a[c * _LANES + i])
             ov = o[c * _LANES + i]
             o[c * _LANES + i] = ov if ov <= u else u
 

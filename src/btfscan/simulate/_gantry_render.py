@@ -135,6 +135,20 @@ def compose_linear(A, G, S, M, y0, y1, x0, x1, colour, out, a_scale=1.0):
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _coarse_source(p, inv, n):
+    """The coarse cell and weight (s, f) of pixel p for a bilinear upsampling of n cells by 1/inv, as
+    ``cv2.resize`` picks them (centres aligned, clamped at both ends)."""
+    f = np.float32((p + 0.5) * inv - 0.5)
+    s = int(math.floor(f))
+    f -= np.float32(s)
+    if s < 0:
+        s, f = 0, np.float32(0.0)
+    if s >= n - 1:
+        s, f = n - 1, np.float32(0.0)
+    return s, f
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _finish_constants(H, W, exposure, shot, read):
     """The meter's centre and Gaussian width, and the float32 constants of :func:`_finish_row`."""
     f = np.float32
@@ -202,15 +216,7 @@ def compose_finish(A, Gc, S, M, y0, y1, x0, x1, colour, a_scale, exposure, bank,
     sxs = np.empty(W, np.int64)
     fxs = np.empty(W, np.float32)
     for x in range(W):
-        fx = np.float32((x + 0.5) * inv - 0.5)
-        sx = int(math.floor(fx))
-        fx -= np.float32(sx)
-        if sx < 0:
-            sx, fx = 0, np.float32(0.0)
-        if sx >= nbx - 1:
-            sx, fx = nbx - 1, np.float32(0.0)
-        sxs[x] = sx
-        fxs[x] = fx
+        sxs[x], fxs[x] = _coarse_source(x, inv, nbx)
     rows = np.empty((2, W, 4), np.float32)  # coarse rows sy, sy + 1 interpolated along x
     have = (-1, -1)
     G = np.empty((W, 4), np.float32)
@@ -227,13 +233,7 @@ def compose_finish(A, Gc, S, M, y0, y1, x0, x1, colour, a_scale, exposure, bank,
     cx, cy, sig2, ex, sh, r2, zero, one, scale, half = _finish_constants(H, W, exposure, shot, read)
     idx = np.empty(W * 3, np.int32)
     for y in range(H):
-        fy = np.float32((y + 0.5) * inv - 0.5)
-        sy = int(math.floor(fy))
-        fy -= np.float32(sy)
-        if sy < 0:
-            sy, fy = 0, np.float32(0.0)
-        if sy >= nby - 1:
-            sy, fy = nby - 1, np.float32(0.0)
+        sy, fy = _coarse_source(y, inv, nby)
         sy1 = min(sy + 1, nby - 1)
         if have != (sy, sy1):
             for k in range(2):
