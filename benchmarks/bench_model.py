@@ -3,7 +3,8 @@
 * speed: fit + reconstruct a 300×300 crop (goal: ≤ 8 s on the 2-core machine, must reach ≤ 15 s;
   a per-texel fit is arithmetic, so the row has no measured limit: it reports the CPU milliseconds
   per texel beside the time, which a loaded machine inflates less than the wall time),
-  in memory block by block (64×64, outputs discarded: the method's own cost) and
+  in memory block by block (64×64, each block's outputs written into one reused buffer and
+  discarded: the method's own cost) and
   store to store through ``btfscan.reconstruct.reconstruct`` (includes writing the
   6561-image float16 BTF), each in a fresh subprocess that polls its peak RSS.
   The input is realistic: the sparse samples of ``fabric38`` on a 30×30 grid,
@@ -51,6 +52,9 @@ fit_s = fit_cpu = 0.0
 if mode == "array":
     x = np.asarray(ds.images[:], dtype=np.float32)
     n = x.shape[1]
+    # one output buffer for every block, as a streaming consumer keeps it (no first touch of a fresh
+    # 322 MB array per block)
+    buf = np.empty(p.n_targets * 64 * 64 * 3, dtype=np.float32)
     for r0 in range(0, n, 64):
         for c0_ in range(0, n, 64):
             blk = np.ascontiguousarray(x[:, r0:r0 + 64, c0_:c0_ + 64])
@@ -59,7 +63,8 @@ if mode == "array":
             fit_s += time.perf_counter() - f0
             fc1 = proc.cpu_times()
             fit_cpu += (fc1.user - fc0.user) + (fc1.system - fc0.system)
-            y = p.apply(blk)
+            shape = (p.n_targets,) + blk.shape[1:]
+            y = p.apply(blk, out=buf[:int(np.prod(shape))].reshape(shape))
             del y
 else:
     reconstruct(src, sys.argv[3], method="model", block=64, progress=False, overwrite=True)

@@ -278,3 +278,23 @@ def test_output_is_model_plus_interpolated_residual(shrink):
     alone = prepare("model", slice_directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, bound=False,
                     residual=False).apply(x).reshape(ref.shape)
     np.testing.assert_allclose(alone, m_t, rtol=1e-5, atol=1e-6)
+
+
+def test_store_to_store_matches_in_memory(tmp_path):
+    # `reconstruct` maps the store tile by tile (a 2×2 tile and a 2×1 edge tile), the tiles filling the
+    # output buffers of one run in turn: the values of reconstruct_array on the whole crop
+    from btfscan.geometry import DEFAULT_PITCH_MM
+    from btfscan.io import create_imageset, open_imageset
+    from btfscan.reconstruct import reconstruct
+
+    texels = population(1, seed=7, kinds=("ggx", "retro", "glint", "lambert", "fibre", "ward"))
+    x = evaluate_population(texels, DIRS).reshape(len(DIRS), 2, 3, 3).astype(np.float32)
+    src = tmp_path / "s.zarr"
+    with create_imageset(src, directions=DIRS, height=2, width=3, kind="slices", sampling="slices", dtype="float32",
+                         slice_index=SLICE_INDEX, slices=SLICES, pixel_pitch_mm=DEFAULT_PITCH_MM) as w:
+        w.images[:] = x
+    out = reconstruct(src, tmp_path / "b.zarr", method="model", block=2, dtype="float32", progress=False, saturation=None)
+    got = np.asarray(open_imageset(out).images[:])
+    ref = reconstruct_array(x, directions=DIRS, slice_index=SLICE_INDEX, slices=SLICES, method="model", saturation=None)
+    assert got.shape == (len(TARGETS), 2, 3, 3) and np.isfinite(got).all() and got.min() >= 0.0
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)

@@ -173,3 +173,29 @@ def test_fit_confirmed_only_by_the_lobe_tail_is_bounded():
     assert np.all(out <= u * (1 + 1e-5) + 1e-6)
     assert float(out[~MEASURED].max()) < 0.9 * float(free[~MEASURED].max())
     np.testing.assert_array_equal(out[MEASURED], free[MEASURED])
+
+
+def test_apply_into_a_reused_buffer():
+    # a caller streaming blocks passes one buffer: filled in place (whatever it held), the same values
+    # as a fresh output, bounded and unbounded; a buffer of another shape is refused, naming `out`
+    texels = population(3, seed=6, kinds=("glint", "ggx", "retro"))
+    x = _samples(texels).astype(np.float32)
+    for bound in (True, False):
+        p = _prepared(bound=bound)
+        ref = p.apply(x)
+        buf = np.full(ref.shape, np.nan, dtype=np.float32)
+        got = p.apply(x, out=buf)
+        assert got is buf
+        np.testing.assert_array_equal(buf, ref)
+        flat = np.full(ref.size + 7, -1.0, dtype=np.float32)  # a view into a larger buffer
+        view = flat[:ref.size].reshape(ref.shape)
+        assert p.apply(x, out=view) is view
+        np.testing.assert_array_equal(view, ref)
+        assert np.all(flat[ref.size:] == -1.0)
+        strided = np.zeros(ref.shape[:-1] + (6,), dtype=np.float32)[..., ::2]  # not contiguous: copied in
+        np.testing.assert_array_equal(p.apply(x, out=strided), ref)
+    with pytest.raises(BtfscanError, match=r"^method 'model': out must have shape \(6561, 1, 9, 3\), got \(6561, 1, 8, 3\)$"):
+        p.apply(x, out=np.empty((6561, 1, 8, 3), np.float32))
+    from pathlib import Path
+
+    assert "### `model-apply-out`" in (Path(__file__).resolve().parents[1] / "docs" / "errors.md").read_text(encoding="utf-8")

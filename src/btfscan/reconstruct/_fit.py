@@ -7,7 +7,7 @@ each channel are the exact nonnegative least-squares solution
 channel mean, the linear colours are solved per channel at the end). Starts: a
 small grid of normals (half-vector of the brightest sample, light of the brightest
 sample, +z) × roughness/anisotropy candidates, the best one is refined by
-projected LM with forward-difference Jacobians, a soft-L1 robust loss (IRLS
+projected LM with analytic Jacobians, a soft-L1 robust loss (IRLS
 weights) and saturated samples treated as lower bounds. Everything runs in numba,
 in parallel over texels.
 """
@@ -179,10 +179,22 @@ def _fit_texel(y3, sat3, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_st
 
 
 @nb.njit(cache=True, parallel=True, error_model="numpy")
-def _fit_all(Y, SAT, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out, cost, iters):
-    T = Y.shape[0]
+def _fit_all(X, level, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out, cost, iters):
+    """Fit every texel of X (S, T, 3) (float32 or float64, as given: no copy of the block). A sample at
+    or above ``level`` (+inf: none) is a lower bound; a non-finite one is a lower bound of 0 (no
+    information). Each texel's samples become float64 (3, S) rows here, in parallel."""
+    S = X.shape[0]
+    T = X.shape[1]
     for t in nb.prange(T):
-        cost[t], iters[t] = _fit_texel(Y[t], SAT[t], geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out[t])
+        y3 = np.empty((3, S))
+        sat3 = np.empty((3, S), dtype=nb.boolean)
+        for s in range(S):
+            for c in range(3):
+                v = np.float64(X[s, t, c])
+                fin = np.isfinite(v)
+                y3[c, s] = v if fin else 0.0
+                sat3[c, s] = (not fin) or (v >= level)
+        cost[t], iters[t] = _fit_texel(y3, sat3, geo, lo, hi, grid_alpha, delta_rel, max_iter, tol, n_starts, out[t])
 
 
 def _default_grid() -> NDArray[np.float64]:
@@ -212,27 +224,22 @@ def fit_model(
     sample. Returns ``(params (T, 16), cost (T,))``; parameters are finite and the
     linear coefficients nonnegative.
     """
-    y = np.asarray(samples, dtype=np.float64)
+    y = np.asarray(samples)
+    if y.dtype not in (np.float32, np.float64):
+        y = y.astype(np.float64)
     if y.ndim != 3 or y.shape[2] != 3:
         raise ValueError(f"samples must have shape (S, T, 3), got {y.shape}")
     geo = direction_geometry(directions)
     if geo.shape[0] != y.shape[0]:
         raise ValueError(f"{geo.shape[0]} directions for {y.shape[0]} samples")
-    Y = np.ascontiguousarray(y.transpose(1, 2, 0))  # (T, 3, S)
-    finite = np.isfinite(Y)
-    if saturation is None:
-        SAT = np.zeros(Y.shape, dtype=np.bool_)
-    else:
-        SAT = finite & (Y >= saturation)
-    # a non-finite sample: value 0 as a lower bound, i.e. no information
-    SAT |= ~finite
-    Y = np.where(finite, Y, 0.0)
-    T = Y.shape[0]
+    y = np.ascontiguousarray(y)
+    T = y.shape[1]
     out = np.zeros((T, N_PARAMS), dtype=np.float64)
     cost = np.zeros(T, dtype=np.float64)
     iters = np.zeros(T, dtype=np.int64)
+    level = math.inf if saturation is None else float(saturation)
     if T:
-        _fit_all(Y, SAT, np.ascontiguousarray(geo.T), LOWER, UPPER, _default_grid(), float(robust_scale), int(max_iter), float(tol), int(n_starts), out, cost, iters)
+        _fit_all(y, level, np.ascontiguousarray(geo.T), LOWER, UPPER, _default_grid(), float(robust_scale), int(max_iter), float(tol), int(n_starts), out, cost, iters)
     fit_model.last_iterations = iters
     bad = ~np.isfinite(out).all(axis=1)
     if bad.any():  # cannot happen by construction; never hand NaN downstream

@@ -1,10 +1,25 @@
 """Projected Levenberg–Marquardt of the ``model`` fit on the variable-projection residual.
 
 The robust (soft-L1, IRLS) cost with saturated samples as lower bounds, the
-analytic Jacobian of the lobe of :mod:`btfscan.reconstruct._reflectance`, Kaufman's
-projection of it off the span of the active basis functions, and the LM loop
-over the 7 nonlinear parameters. All numba, called once per texel by
-:mod:`btfscan.reconstruct._fit`.
+analytic Jacobian of the model of :mod:`btfscan.reconstruct._reflectance` in all 7
+nonlinear parameters, Kaufman's projection of it off the span of the active basis
+functions, and the LM loop over the 7 nonlinear parameters. All numba, called once
+per texel by :mod:`btfscan.reconstruct._fit`.
+
+The Jacobian agrees with central differences of the model (paper §III's slices: two elevations):
+
+>>> from btfscan.reconstruct._reflectance import direction_geometry
+>>> d = np.array([(a, p, b, p + q) for a in (30, 65) for b in (30, 65) for p in range(5, 360, 45)
+...               for q in (20, 95, 170, 250)], dtype=float)
+>>> geo = np.ascontiguousarray(direction_geometry(d).T)
+>>> th = np.array([0.2, -0.3, 0.4, math.log(0.3), math.log(0.15), 0.4, math.log(0.3)])
+>>> c = np.array([0.3, 0.5, 0.2])
+>>> def model(t):
+...     B = np.empty((3, len(d))); _basis(t, geo, B); return B
+>>> J = np.empty((7, len(d))); _jacobian(th, geo, c, model(th), J)
+>>> fd = np.array([c @ (model(th + 1e-6 * e) - model(th - 1e-6 * e)) / 2e-6 for e in np.eye(7)])
+>>> bool(np.abs(J - fd).max() < 1e-5 * np.abs(fd).max())
+True
 """
 
 from __future__ import annotations
@@ -16,7 +31,7 @@ import numpy as np
 
 from btfscan.reconstruct._nnls import _solve_linear, _solve_sym
 from btfscan.reconstruct._numba_cache import flush_if_changed
-from btfscan.reconstruct._reflectance import _basis, _frame
+from btfscan.reconstruct._reflectance import _basis, _frame, _frame_slope
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -59,13 +74,26 @@ def _clip(th, lo, hi):
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
-def _basis_jac(th, geo, c, B, J):
-    """Rows 2–6 of J (7, S): derivative of the model cᵀB w.r.t. ψ, ln αx, ln αy, F0, ln w.
+def _jacobian(th, geo, c, B, J):
+    """J (7, S): derivative of the model cᵀB w.r.t. the 7 nonlinear parameters (sx, sy, ψ, ln αx,
+    ln αy, F0, ln w) at fixed linear coefficients c, analytic, in one branch-free pass over the samples.
 
-    Two branch-free passes over the samples (rows of J contiguous; at most three rows written per
-    pass, so the vectoriser's alias checks stay few and both passes vectorise): 0 where the sample
-    faces away from the normal (l·n ≤ 0), and the lobe's rows 0 where its basis function is."""
+    The lobe's rows are its logarithmic derivatives times c₁·B₁ (0 where the lobe is, so they need no
+    test: q ≥ 1 and sl, sv > 0 keep them finite), in the form of
+    :func:`~btfscan.reconstruct._reflectance._basis`, 2·dnorm·F·lns / (q² (vns·sl + lns·sv)), its floors
+    of l·n and v·n included. The slopes tilt the frame (u, w, n) of all three basis functions: a
+    rotation at rate ω (:func:`~btfscan.reconstruct._reflectance._frame_slope` gives dn, du, dw);
+    diffuse and retro follow d(l·n), 0 where l·n ≤ 0."""
     nx, ny, nz, ux, uy, uz, wx, wy, wz = _frame(th)
+    xnx, xny, xnz, xux, xuy, xuz, xwx, xwy, xwz = _frame_slope(th, 0)
+    ynx, yny, ynz, yux, yuy, yuz, ywx, ywy, ywz = _frame_slope(th, 1)
+    # the frame's turning rate ω = (ω_u, ω_w, ω_n) per slope, in the frame's coordinates
+    xou = -(xnx * wx + xny * wy + xnz * wz)
+    xow = xnx * ux + xny * uy + xnz * uz
+    xon = xux * wx + xuy * wy + xuz * wz
+    you = -(ynx * wx + yny * wy + ynz * wz)
+    yow = ynx * ux + yny * uy + ynz * uz
+    yon = yux * wx + yuy * wy + yuz * wz
     ax = math.exp(th[3])
     ay = math.exp(th[4])
     ax2 = ax * ax
@@ -74,8 +102,11 @@ def _basis_jac(th, geo, c, B, J):
     iay2 = 1.0 / ay2
     f0 = th[5]
     kf = 1.0 / f0 - 1.0
-    wr = math.exp(th[6])
-    iw = 1.0 / wr
+    kf0 = -1.0 / (f0 * f0)
+    iw = 1.0 / math.exp(th[6])
+    dax = ax2 - ay2
+    dq_psi = 2.0 * (iax2 - iay2)
+    c0 = c[0]
     c1 = c[1]
     c2 = c[2]
     S = geo.shape[1]
@@ -92,63 +123,73 @@ def _basis_jac(th, geo, c, B, J):
     gf5 = geo[10]
     B1 = B[1]
     B2 = B[2]
+    J0 = J[0]
+    J1 = J[1]
     J2 = J[2]
     J3 = J[3]
     J4 = J[4]
     J5 = J[5]
     J6 = J[6]
-    # F0 and the retro width
-    for s in range(S):
-        ln = gl0[s] * nx + gl1[s] * ny + gl2[s] * nz
-        z = (1.0 - glv[s]) * iw
-        b1 = B1[s]
-        f5 = gf5[s]
-        # F0: b1 ∝ (1 + kf F5), dkf/dF0 = −1/F0²
-        J5[s] = c1 * b1 * (-f5 / (f0 * f0)) / (1.0 + kf * f5) if ((ln > 0.0) & (b1 != 0.0)) else 0.0
-        J6[s] = c2 * B2[s] * 2.0 * z / (1.0 + z) if ln > 0.0 else 0.0
-    # ψ, ln αx, ln αy
     for s in range(S):
         lx = gl0[s]
         ly = gl1[s]
         lz = gl2[s]
-        ln = lx * nx + ly * ny + lz * nz
-        b1 = B1[s]
-        on = (ln > 0.0) & (b1 != 0.0)
         vx = gv0[s]
         vy = gv1[s]
         vz = gv2[s]
         hx = gh0[s]
         hy = gh1[s]
         hz = gh2[s]
+        ln = lx * nx + ly * ny + lz * nz
         vn = vx * nx + vy * ny + vz * nz
         hn = hx * nx + hy * ny + hz * nz
         hu = hx * ux + hy * uy + hz * uz
         hw = hx * wx + hy * wy + hz * wz
-        q = hu * hu * iax2 + hw * hw * iay2 + hn * hn
         lu = lx * ux + ly * uy + lz * uz
         lw = lx * wx + ly * wy + lz * wz
         vu = vx * ux + vy * uy + vz * uz
         vw = vx * wx + vy * wy + vz * wz
-        il2 = 1.0 / max(ln * ln, 1e-300)
-        iv2 = 1.0 / max(vn * vn, 1e-300)
-        Sl = math.sqrt(1.0 + (lu * lu * ax2 + lw * lw * ay2) * il2)
-        Sv = math.sqrt(1.0 + (vu * vu * ax2 + vw * vw * ay2) * iv2)
-        iSS = 1.0 / (Sl + Sv)
-        iq = 1.0 / q
-        cb = c1 * b1
-        # ψ
-        dq = 2.0 * hu * hw * (iax2 - iay2)
-        d2 = 2.0 * (ax2 - ay2)
-        dS = 0.5 * (lu * lw * d2 * il2 / Sl + vu * vw * d2 * iv2 / Sv)
-        J2[s] = cb * (-2.0 * dq * iq - dS * iSS) if on else 0.0
-        # ln αx
-        dq = -2.0 * hu * hu * iax2
-        dS = 0.5 * (2.0 * lu * lu * ax2 * il2 / Sl + 2.0 * vu * vu * ax2 * iv2 / Sv)
-        J3[s] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS) if on else 0.0
-        # ln αy
-        dq = -2.0 * hw * hw * iay2
-        dS = 0.5 * (2.0 * lw * lw * ay2 * il2 / Sl + 2.0 * vw * vw * ay2 * iv2 / Sv)
-        J4[s] = cb * (-1.0 - 2.0 * dq * iq - dS * iSS) if on else 0.0
+        lns = max(ln, 1e-6)
+        vns = max(vn, 1e-4)
+        sl = math.sqrt(lns * lns + (lu * lu * ax2 + lw * lw * ay2))
+        sv = math.sqrt(vns * vns + (vu * vu * ax2 + vw * vw * ay2))
+        zz = (1.0 - glv[s]) * iw
+        iz = 1.0 / (1.0 + zz)
+        pos = 1.0 if ln > 0.0 else 0.0
+        fl = 1.0 if ln > 1e-6 else 0.0
+        fv = 1.0 if vn > 1e-4 else 0.0
+        kd = (c0 + c2 * iz * iz) * pos
+        cb = c1 * B1[s]
+        iq = 1.0 / (hu * hu * iax2 + hw * hw * iay2 + hn * hn)
+        hsl = 0.5 / sl
+        hsv = 0.5 / sv
+        iden = 1.0 / (vns * sl + lns * sv)
+        ilns = 1.0 / lns
+        # ψ, ln αx, ln αy: dlog b1 = −2 dq/q − (vns·dsl + lns·dsv)/den (+ −1 for dnorm ∝ 1/(αx αy))
+        a = vns * hsl
+        b = lns * hsv
+        J2[s] = cb * (-2.0 * dq_psi * hu * hw * iq - 2.0 * dax * (a * lu * lw + b * vu * vw) * iden)
+        J3[s] = cb * (-1.0 + 4.0 * hu * hu * iax2 * iq - 2.0 * ax2 * (a * lu * lu + b * vu * vu) * iden)
+        J4[s] = cb * (-1.0 + 4.0 * hw * hw * iay2 * iq - 2.0 * ay2 * (a * lw * lw + b * vw * vw) * iden)
+        f5 = gf5[s]
+        J5[s] = cb * kf0 * f5 / (1.0 + kf * f5)  # B1 ∝ 1 + kf·F5, dkf/dF0 = −1/F0²
+        J6[s] = c2 * B2[s] * 2.0 * zz * iz  # B2 ∝ 1/z², z = 1 + (1 − l·v)/w
+        # slopes: the frame turns at ω = (ω_u, ω_w, ω_n); a fixed vector's frame coordinates change by
+        # d(x_u) = ω_n x_w − ω_w x_n, d(x_w) = ω_u x_n − ω_n x_u, d(x_n) = ω_w x_u − ω_u x_w; hdq = ½ dq
+        dln = xow * lu - xou * lw
+        dvn = (xow * vu - xou * vw) * fv
+        dls = dln * fl
+        hdq = hu * (xon * hw - xow * hn) * iax2 + hw * (xou * hn - xon * hu) * iay2 + hn * (xow * hu - xou * hw)
+        dsl = (lns * dls + ax2 * lu * (xon * lw - xow * ln) + ay2 * lw * (xou * ln - xon * lu)) * 2.0 * hsl
+        dsv = (vns * dvn + ax2 * vu * (xon * vw - xow * vn) + ay2 * vw * (xou * vn - xon * vu)) * 2.0 * hsv
+        J0[s] = kd * dln + cb * (dls * ilns - 4.0 * hdq * iq - (dvn * sl + vns * dsl + dls * sv + lns * dsv) * iden)
+        dln = yow * lu - you * lw
+        dvn = (yow * vu - you * vw) * fv
+        dls = dln * fl
+        hdq = hu * (yon * hw - yow * hn) * iax2 + hw * (you * hn - yon * hu) * iay2 + hn * (yow * hu - you * hw)
+        dsl = (lns * dls + ax2 * lu * (yon * lw - yow * ln) + ay2 * lw * (you * ln - yon * lu)) * 2.0 * hsl
+        dsv = (vns * dvn + ax2 * vu * (yon * vw - yow * vn) + ay2 * vw * (you * vn - yon * vu)) * 2.0 * hsv
+        J1[s] = kd * dln + cb * (dls * ilns - 4.0 * hdq * iq - (dvn * sl + vns * dsl + dls * sv + lns * dsv) * iden)
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -256,7 +297,7 @@ def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
     """Projected Levenberg–Marquardt on the variable-projection residual, from ``th`` (in place).
 
     Kaufman's Jacobian: the model derivative at fixed linear coefficients c (analytic
-    for ψ, αx, αy, F0, w; forward differences for the two slopes), projected off the
+    in all seven parameters), projected off the
     span of the active basis functions. IRLS weights ``w`` (soft-L1) are updated every
     iteration. On return B, c, w belong to ``th``; returns (robust cost, iterations).
     """
@@ -286,15 +327,7 @@ def _lm(th, y, sat, w, delta, geo, lo, hi, max_iter, tol, B, c):
         cost = _model_and_cost(B, c, y, sat, delta, m)
         if cost <= 1e-30 or c[1] <= 0.0 and c[2] <= 0.0:
             break  # exact, or no nonlinear term left to adjust
-        _basis_jac(th, geo, c, B, J)
-        for j in range(2):
-            for i in range(P):
-                trial[i] = th[i]
-            trial[j] = th[j] + 1e-6
-            _basis(trial, geo, Bt)
-            Jj = J[j]
-            for s in range(S):
-                Jj[s] = ((c[0] * Bt[0, s] + c[1] * Bt[1, s] + c[2] * Bt[2, s]) - m[s]) * 1e6
+        _jacobian(th, geo, c, B, J)
         _kaufman(B, c, w, J)
         # Gauss–Newton system of the IRLS-weighted residual (weights w; w = 0 terms add nothing)
         _normal_equations(J, w, y, m, A, g)

@@ -143,9 +143,13 @@ def _row_sum(o, src, ptr, idx, dat, t):
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _neighbour_max(mx, nbad, qb, bad, ptr, idx, j):
-    """mx (3·K) = max over the CSR row j of qb[idx] (qb (S, 3·K)), nbad (K) = Σ bad[idx]."""
+    """mx (3·K) = max over the CSR row j of qb[idx] (qb (S, 3·K)), nbad (K) = Σ bad[idx].
+
+    qb ≥ 0 (facet densities), so mx and qb come as their int32 bit patterns (``.view(np.int32)``):
+    non-negative IEEE floats order as their bits do, and an integer max vectorises where a float
+    max of a loaded and a stored value does not (8 lanes an instruction instead of one)."""
     for i in range(3 * _LANES):
-        mx[i] = 0.0
+        mx[i] = 0
     for i in range(_LANES):
         nbad[i] = 0.0
     # two passes, one output array each: few alias checks, so both inner loops vectorise
@@ -156,9 +160,7 @@ def _neighbour_max(mx, nbad, qb, bad, ptr, idx, j):
     for e in range(ptr[j], ptr[j + 1]):
         s = idx[e]
         for i in range(3 * _LANES):
-            v = qb[s, i]
-            m = mx[i]
-            mx[i] = v if v > m else m  # a select: vectorises to a max
+            mx[i] = max(mx[i], qb[s, i])
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
@@ -226,9 +228,10 @@ def _held(o, ub, a, values):
 @nb.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, use_res, r2, bsel,
                  nb_ptr, nb_idx, nb_set, order, same, agreement, values, out):
-    """out (T, N, 3) float32 of the ``model`` method for samples X (S, N, 3) (finite) and texel constants
-    Fs (25, N) of :func:`_texel_constants` (Fs32: the same in float32); gs (float64), gt (float32): the
-    direction geometry of samples and targets; the CSR data r_dat, b_dat float32.
+    """out (T, N, 3) float32 of the ``model`` method for samples X (S, N, 3) (a non-finite one counts
+    as 0) and texel constants Fs (25, N) of :func:`_texel_constants` (Fs32: the same in float32);
+    gs (float64), gt (float32): the direction geometry of samples and targets; the CSR data r_dat,
+    b_dat float32.
 
     out = κ·model + R·(x − κ·model at the samples), ≥ 0, when ``use_res`` (else the model), κ the fit's
     R² when ``r2`` (else 1), R the residual's linear map (CSR r_*); then, at the targets with
@@ -245,6 +248,7 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
     N = X.shape[1]
     T = gt.shape[0]
     K = _LANES
+    Xbits = X.view(np.int32)
     n_blocks = (N + K - 1) // K
     for blk in nb.prange(n_blocks):
         n0 = blk * K
@@ -266,7 +270,10 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
         for s in range(S):
             for i in range(k):
                 for c in range(3):
-                    xb[s, c * K + i] = X[s, n0 + i, c]
+                    # a non-finite sample (all exponent bits set: tested on the bits, which fastmath
+                    # cannot assume away as it does isfinite) carries no information: 0
+                    fin = (Xbits[s, n0 + i, c] & 0x7F800000) != 0x7F800000
+                    xb[s, c * K + i] = X[s, n0 + i, c] if fin else np.float32(0.0)
         # ---- the model at the samples: residual, R², and what the bound needs of each sample
         kap = np.ones(K, dtype=np.float32)
         mean = np.zeros(3 * K)
@@ -310,6 +317,8 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
         o = oa[:3 * K]
         a = oa[3 * K:]
         mx = np.zeros(3 * K, dtype=np.float32)
+        mxi = mx.view(np.int32)
+        qbi = qb.view(np.int32)
         ub = np.zeros(3 * K, dtype=np.float32)
         nbad = np.zeros(K, dtype=np.float32)
         cur = -1
@@ -334,7 +343,7 @@ def _apply_fused(Fs, Fs32, X, gs, gt, r_ptr, r_idx, r_dat, b_ptr, b_idx, b_dat, 
                 _model_only(o, W)
             if j >= 0:
                 if nb_set[j] != cur:
-                    _neighbour_max(mx, nbad, qb, bad, nb_ptr, nb_idx, j)
+                    _neighbour_max(mxi, nbad, qbi, bad, nb_ptr, nb_idx, j)
                     cur = nb_set[j]
                 some = np.float32(1.0) if nb_ptr[j + 1] > nb_ptr[j] else np.float32(0.0)
                 if both:
@@ -366,6 +375,8 @@ class ModelPrepared(Prepared):
     """The ``model`` method prepared for one geometry (see the module docstring)."""
 
     linear = False
+    #: ``apply`` takes ``out=``: a buffer the caller reuses across blocks
+    apply_into = True
 
     def __init__(
         self,
@@ -415,14 +426,16 @@ class ModelPrepared(Prepared):
         if self.saturation == "auto":
             # an 8-bit-range capture (nothing above 1) has its top values clipped;
             # HDR data (a dense reference, the simulator without clipping) are left alone
-            finite = x[np.isfinite(x)]
-            return CLIP_LEVEL if finite.size and float(finite.max()) <= 1.0 + 1e-6 else None
+            top = float(np.max(x, where=np.isfinite(x), initial=-np.inf))
+            return CLIP_LEVEL if math.isfinite(top) and top <= 1.0 + 1e-6 else None
         return float(self.saturation)
 
     def fit(self, block: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Parameters (h·w, 16) and robust cost (h·w,) of a block (S, h, w, 3); cached per block."""
         x = self._check(block)
-        key = hashlib.blake2b(x.tobytes(), digest_size=16).digest() + repr(x.shape).encode()
+        # SHA-256 (hardware-accelerated where the CPU has SHA extensions: twice BLAKE2's speed here),
+        # read in place (one pass over the block, a few % of fitting it)
+        key = hashlib.sha256(memoryview(x).cast("B")).digest() + repr(x.shape).encode()
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1], self._cache[2]
         s, h, w, _ = x.shape
@@ -440,14 +453,20 @@ class ModelPrepared(Prepared):
 
     # -- Prepared API -----------------------------------------------------------------------
 
-    def _fused(self, x: NDArray[np.float32], params: NDArray, *, values: bool = False) -> NDArray[np.float32]:
-        """The outputs (``values``: the bound U) of a block x (S, h, w, 3) in one pass (:func:`_apply_fused`)."""
+    def _fused(self, x: NDArray[np.float32], params: NDArray, *, values: bool = False,
+               out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """The outputs (``values``: the bound U) of a block x (S, h, w, 3) in one pass (:func:`_apply_fused`),
+        written into ``out`` (T, h, w, 3) float32 C-contiguous if given."""
         s = x.shape[0]
-        xs = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0).reshape(s, -1, 3)
+        xs = x.reshape(s, -1, 3)  # non-finite samples count as 0 (in the kernel)
         n = xs.shape[1]
         F = np.empty((n, 25))
         _texel_constants(np.ascontiguousarray(params, dtype=np.float64), F)
-        out = np.empty((self.n_targets, n, 3), dtype=np.float32)
+        shape = (self.n_targets,) + x.shape[1:]
+        given = out
+        if given is None or given.shape != shape or given.dtype != np.float32 or not given.flags.c_contiguous:
+            out = np.empty(shape, dtype=np.float32)
+        out = out.reshape(self.n_targets, n, 3)
         b = self.bound
         if self._geo is None:
             m = self.residual.matrix.tocsr() if isinstance(self.residual, LinearPrepared) else None
@@ -475,26 +494,38 @@ class ModelPrepared(Prepared):
         if n:
             _apply_fused(np.ascontiguousarray(F.T), np.ascontiguousarray(F.T, dtype=np.float32), xs, gs, gt, *r, *lb, use_res,
                          self.shrink == "r2", bsel, nb_ptr, nb_idx, nb_set, order, same and use_res, agreement, values, out)
-        return out.reshape((self.n_targets,) + x.shape[1:])
+        out = out.reshape(shape)
+        if given is not None and out is not given:
+            given[...] = out
+            return given
+        return out
 
-    def apply(self, block: Any) -> NDArray[np.float32]:
+    def apply(self, block: Any, *, out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """float32 (S, h, w, 3) -> float32 (T, h, w, 3); written into ``out`` if given (a C-contiguous
+        float32 array of that shape is filled in place: a caller that streams blocks reuses one buffer
+        and saves the first touch of a fresh T·h·w·3 array)."""
         x = self._check(block)
         _, h, w, _ = x.shape
+        if out is not None and out.shape != (self.n_targets, h, w, 3):
+            raise BtfscanError(f"method 'model': out must have shape {(self.n_targets, h, w, 3)}, got {out.shape}")
         params, _ = self.fit(x)
         if self.residual is None or isinstance(self.residual, LinearPrepared):
-            return self._fused(x, params)
+            return self._fused(x, params, out=out)
         # a non-linear residual method (the bound needs a linear one): the steps one after another
-        out = evaluate_model(self.target_directions, params).reshape(self.n_targets, h, w, 3)
+        res = evaluate_model(self.target_directions, params).reshape(self.n_targets, h, w, 3)
         m_s = evaluate_model(self.slice_directions, params).reshape(x.shape)
         xf = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         if self.shrink == "r2":
             # trust in the model per texel: out = κ·(model + L·residual) + (1 − κ)·L·samples
             kappa = explained_variance(xf, m_s)
             m_s *= kappa[None, :, :, None]
-            out *= kappa[None, :, :, None]
-        out += self.residual.apply(xf - m_s)
-        np.maximum(out, 0.0, out=out)
-        return out  # finite by construction (sanitised inputs, bounded parameters)
+            res *= kappa[None, :, :, None]
+        res += self.residual.apply(xf - m_s)
+        np.maximum(res, 0.0, out=res)
+        if out is not None:
+            out[...] = res
+            return out
+        return res  # finite by construction (sanitised inputs, bounded parameters)
 
     def extrapolation_bound(self, block: Any) -> NDArray[np.float32]:
         """The bound U (T, h, w, 3) that ``bound=True`` holds the outputs to: +inf where it does not

@@ -113,6 +113,49 @@ def _frame(th):
             -s * tx + c * bx, -s * ty + c * by, -s * tz + c * bz)
 
 
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _frame_slope(th, e):
+    """Derivatives of the frame of :func:`_frame` with respect to the slope ``e`` (0: sx, 1: sy):
+    dn, du, dw (9 floats). n = p/|p| with p = (sx, sy, 1); t = a/|a| with a = e_x − nx·n; b = n × t;
+    u, w = t, b turned by ψ about n."""
+    sx = th[0]
+    sy = th[1]
+    inv = 1.0 / math.sqrt(1.0 + sx * sx + sy * sy)
+    nx = sx * inv
+    ny = sy * inv
+    nz = inv
+    # dn = (e_slope − n_slope · n) / |p|
+    ex = 1.0 if e == 0 else 0.0
+    ey = 1.0 - ex
+    ne = nx if e == 0 else ny
+    dnx = (ex - ne * nx) * inv
+    dny = (ey - ne * ny) * inv
+    dnz = (0.0 - ne * nz) * inv
+    ax = 1.0 - nx * nx
+    ay = -nx * ny
+    az = -nx * nz
+    tn = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
+    tx = ax * tn
+    ty = ay * tn
+    tz = az * tn
+    # da = −(dnx n + nx dn); dt = (da − t (t·da)) / |a|
+    dax = -(dnx * nx + nx * dnx)
+    day = -(dnx * ny + nx * dny)
+    daz = -(dnx * nz + nx * dnz)
+    td = tx * dax + ty * day + tz * daz
+    dtx = (dax - tx * td) * tn
+    dty = (day - ty * td) * tn
+    dtz = (daz - tz * td) * tn
+    # db = dn × t + n × dt
+    dbx = (dny * tz - dnz * ty) + (ny * dtz - nz * dty)
+    dby = (dnz * tx - dnx * tz) + (nz * dtx - nx * dtz)
+    dbz = (dnx * ty - dny * tx) + (nx * dty - ny * dtx)
+    c = math.cos(th[2])
+    s = math.sin(th[2])
+    return (dnx, dny, dnz, c * dtx + s * dbx, c * dty + s * dby, c * dtz + s * dbz,
+            -s * dtx + c * dbx, -s * dty + c * dby, -s * dtz + c * dbz)
+
+
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _basis(th, geo, B):
     """Fill B (3, S) with the diffuse, specular and retro basis functions at ``th``.

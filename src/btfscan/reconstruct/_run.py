@@ -85,8 +85,14 @@ _F16_MAX = float(np.finfo(np.float16).max)
 
 
 def _run_block(
-    src_images: str, dst_images: str, r0: int, r1: int, c0: int, c1: int, prepared: Prepared, where: str
+    src_images: str, dst_images: str, r0: int, r1: int, c0: int, c1: int, prepared: Prepared, where: str,
+    buffers: Any = None,
 ) -> tuple[int, int, dict[str, np.ndarray]]:
+    """One tile: read, map, write. ``buffers`` (a queue shared by one run's tasks, or None): flat float32
+    output buffers that a method taking ``apply(block, out=...)`` fills in turn, so that each tile does
+    not first touch a fresh T·h·w·3 array."""
+    import queue
+
     import zarr
 
     where = f"{where}: texels from row {r0}, column {c0}"
@@ -101,10 +107,24 @@ def _run_block(
             y = prepared.apply_rows(x, t0, t1, out=buf[: t1 - t0])
             write_region(dst, (t0, r0, c0, 0), _cast(y, dst.dtype, where))
     else:
-        y = prepared.apply(x)
-        if y.shape != (prepared.n_targets,) + x.shape[1:]:
-            raise BtfscanError(f"method returned a block of shape {y.shape}, expected {(prepared.n_targets,) + x.shape[1:]}")
+        shape = (prepared.n_targets,) + x.shape[1:]
+        flat = None
+        if buffers is not None and getattr(prepared, "apply_into", False):
+            size = int(np.prod(shape))
+            try:
+                flat = buffers.get_nowait()
+            except queue.Empty:  # none free yet
+                flat = None
+            if flat is None or flat.size < size:
+                flat = np.empty(size, dtype=np.float32)
+            y = prepared.apply(x, out=flat[:size].reshape(shape))
+        else:
+            y = prepared.apply(x)
+        if y.shape != shape:
+            raise BtfscanError(f"method returned a block of shape {y.shape}, expected {shape}")
         write_region(dst, (0, r0, c0, 0), _cast(y, dst.dtype, where))
+        if flat is not None:
+            buffers.put(flat)
     maps = {k: np.asarray(v, dtype=np.float32) for k, v in (prepared.maps(x) or {}).items()}
     return r0, c0, maps
 
@@ -194,14 +214,18 @@ def _bar(total: int, progress: bool):
 
 
 def _execute_local(args_list, prepared, progress: bool, scheduler: str, workers: int | None, where: str) -> list:
+    import queue
+
     import dask
     from dask.callbacks import Callback
     from threadpoolctl import threadpool_limits
 
     prefix = f"btfblock-{uuid.uuid4().hex[:8]}"
     p = dask.delayed(prepared, name=f"prepared-{prefix}")
+    buffers = queue.SimpleQueue()  # output buffers the tasks of this run share (at most one per worker)
     tasks = [
-        dask.delayed(_run_block, pure=False)(*a, p, where, dask_key_name=f"{prefix}-{i}") for i, a in enumerate(args_list)
+        dask.delayed(_run_block, pure=False)(*a, p, where, buffers, dask_key_name=f"{prefix}-{i}")
+        for i, a in enumerate(args_list)
     ]
     n_workers = 1 if scheduler == "synchronous" else (workers or os.cpu_count() or 1)
     with _bar(len(tasks), progress) as bar:
