@@ -108,6 +108,9 @@ def test_height_and_tilt_fit_recovers_the_sample_plane():
     fit = fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8))
     assert fit.plane.height_mm == pytest.approx(0.35, abs=0.05)
     assert fit.residual < fit.residual_at_zero
+    # the stacks built on threads (the frames split between them): the same fit, bit for bit
+    assert fit_sample_plane(frames, poses, K, None, extent_mm=20.0, size=48, k=1, height_range=(0.0, 0.8),
+                            workers=3) == fit
     # registering with the fitted plane puts a sample point where the truth puts it (≤ 0.5 px)
     rv, tv = poses[5]
     true_px, _ = cv2.projectPoints(np.array([[5.0, -4.0, truth.z(5.0, -4.0)]]), rv, tv, K, None)

@@ -123,3 +123,33 @@ def test_the_registrar_reading_only_what_it_needs_gives_the_whole_frames_result(
         np.testing.assert_array_equal(a[1], b[1])
         np.testing.assert_array_equal(a[2], b[2]) if chart else None
         assert a[3] == b[3] and (a[2] is None) == (not chart)
+
+
+@pytest.mark.parametrize("fmt", ["yuv420p", "yuv422p", "yuv444p"])
+@pytest.mark.parametrize("colour", [VideoColour("full", "bt601"), VideoColour("limited", "bt709")])
+def test_gray_regions_and_scattered_samples_are_the_whole_frames_values(fmt, colour):
+    import cv2
+
+    from btfscan.process import linearize
+
+    fr = _frame(fmt=fmt, seed=3)
+    full = frame_rgb(fr, colour)
+    gray = cv2.cvtColor(full, cv2.COLOR_RGB2GRAY)
+    px = FramePixels(fr, colour)
+    for x0, y0, x1, y1 in [(0, 0, 54, 37), (3, 1, 9, 4), (1, 2, 2, 3), (17, 11, 54, 37), (53, 36, 54, 37)]:
+        np.testing.assert_array_equal(px.gray_region(x0, y0, x1, y1), gray[y0:y1, x0:x1])
+    # a kept frame's region: inside it the same values, beyond it what its region() gives
+    kept = FramePixels(StoredFrame.from_frame(fr, (10, 6, 40, 30)), colour)
+    np.testing.assert_array_equal(kept.gray_region(11, 7, 39, 29), gray[7:29, 11:39])
+    np.testing.assert_array_equal(kept.gray_region(0, 0, 20, 20),
+                                  cv2.cvtColor(kept.region(0, 0, 20, 20), cv2.COLOR_RGB2GRAY))
+    rng = np.random.default_rng(1)
+    ys, xs = rng.integers(0, 37, 300), rng.integers(0, 54, 300)
+    dest = rng.permutation(400)[:300]
+    raw, lin = np.zeros((400, 3), np.uint8), np.zeros((400, 3), np.float32)
+    lut = linearize(np.arange(256, dtype=np.uint8), "srgb")
+    assert px.scatter(ys, xs, dest, raw, lin, lut)
+    np.testing.assert_array_equal(raw[dest], full[ys, xs])
+    np.testing.assert_array_equal(lin[dest], linearize(full[ys, xs], "srgb"))
+    assert not kept.scatter(np.array([0]), np.array([0]), np.array([0]), raw, lin, lut)  # beyond its region
+    assert not FramePixels(full, colour).scatter(ys, xs, dest, raw, lin, lut)  # an RGB frame: not planar

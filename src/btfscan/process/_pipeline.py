@@ -204,7 +204,7 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
                 light_warnings: list[str] = ()) -> Path:
     """Write the slice set (atomic): the colour-corrected, flattened images, their directions and
     the per-image record (frame index, measured directions, exposure factor, poses, flat field)."""
-    from btfscan.io import create_imageset
+    from btfscan.io import cast_images, create_imageset
 
     t0 = time.perf_counter()
     dirs = np.concatenate([r.directions for r in slices])
@@ -224,21 +224,29 @@ def write_stage(out: Path, inputs: CaptureInputs, slices: list[RegisteredSlice],
                          dtype=settings.dtype, pixel_pitch_mm=pitch_mm, provenance=prov, slice_index=sidx,
                          slices=inputs.specs, overwrite=overwrite) as w:
         starts = np.cumsum([0] + [len(r.images) for r in slices])
+        # the images as written, all of them, written at once: a slice set's chunk holds all its
+        # images (up to 512) of a block of 64 × 64 texels, so that each chunk is compressed once
+        # (written slice by slice, each chunk would be read, decompressed and compressed again)
+        out_images = np.empty((int(starts[-1]), n_px, n_px, 3), np.dtype(settings.dtype))
 
-        def finished(i: int) -> np.ndarray:  # slice i's images as written
+        def finished(i: int) -> None:  # slice i's images as written, into out_images
             img = corrected_images(slices[i], colour)
             if flat.coefficients is not None:
                 img *= flat.field(starts[i], starts[i + 1])
-            return img
+            out_images[starts[i]:starts[i + 1]] = cast_images(img, out_images.dtype,
+                                                              f"{w.path}: images {starts[i]}..{starts[i + 1] - 1}")
 
-        # the next slice's images computed while this one's are compressed and written
-        with ThreadPoolExecutor(1, thread_name_prefix="btfscan-write") as ahead:
-            job = ahead.submit(finished, 0) if slices else None
-            for i in range(len(slices)):
-                img = job.result()
-                job = ahead.submit(finished, i + 1) if i + 1 < len(slices) else None
-                w.write(int(starts[i]), img)
-                del img
+        # slices side by side (the products, the fields and the cast release the GIL), one BLAS
+        # thread each
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"), \
+                ThreadPoolExecutor(2, thread_name_prefix="btfscan-write") as pool:
+            for job in [pool.submit(finished, i) for i in range(len(slices))]:
+                job.result()
+        if len(out_images):
+            w.write(0, out_images)
+        del out_images
         if flat.coefficients is not None:  # log-surface coefficients (flat_field): a user can undo or inspect them
             w.add_array("flat_field", flat.coefficients.astype(np.float32))
         w.add_array("frame_index", np.concatenate([r.frames for r in slices]).astype(np.int32))
@@ -325,8 +333,12 @@ def process_capture(
                                        cache=cache, settings=settings), inputs.entries, desc="slices: scan+select")
         with timer.stage("lights"):  # what the light stage adds after the scan
             lights, light_warnings = lights_job.result()
-    with timer.stage("plane"):
-        plane = plane_stage(inputs, selections, cam, cache, settings)
+    # the plane fit's stacks on threads, one BLAS thread (the product of each stack with itself is
+    # small: idle BLAS threads spinning beside the stack's threads cost more than they give)
+    from threadpoolctl import threadpool_limits
+
+    with timer.stage("plane"), threadpool_limits(limits=1, user_api="blas"):
+        plane = plane_stage(inputs, selections, cam, cache, settings, workers=workers)
     for s in selections:  # the frames kept for the plane fit; the bright and specular ones stay
         grid = {int(f) for f, r in zip(s.frames.frames, s.frames.role) if r == "grid"}
         for k in [k for k in s.kept if k in grid]:

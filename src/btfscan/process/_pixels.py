@@ -21,11 +21,12 @@ True
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from btfscan._errors import BtfscanError
-from btfscan.process._video import _PLANAR, StoredFrame, _plane, _yuv_to_rgb, frame_rgb
+from btfscan.process._video import _PLANAR, StoredFrame, _plane, _yuv_tables, _yuv_to_rgb, frame_rgb
 
 
 class FramePixels:
@@ -95,6 +96,76 @@ class FramePixels:
         if len(ys) and (ys.min() < 0 or xs.min() < 0 or ys.max() >= Y.shape[0] or xs.max() >= Y.shape[1]):
             return self.full()[ys + oy, xs + ox]  # beyond a kept frame's region: as frame_rgb fills it
         return _convert_samples(Y, U, V, ys, xs, sx, sy, self._coef)
+
+
+    def gray_region(self, x0: int, y0: int, x1: int, y1: int) -> NDArray[np.uint8]:
+        """``cv2.cvtColor(region(x0, y0, x1, y1), cv2.COLOR_RGB2GRAY)``, the gray values computed
+        from the converted pixels in one compiled pass (OpenCV's fixed-point weights)."""
+        if self._planes is not None:
+            Y, U, V, sx, sy, ox, oy = self._planes
+            if x0 >= ox and y0 >= oy and x1 <= ox + Y.shape[1] and y1 <= oy + Y.shape[0]:
+                out = np.empty((max(0, y1 - y0), max(0, x1 - x0)), np.uint8)
+                _gray_samples(Y, U, V, y0 - oy, x0 - ox, sx, sy, self._coef, out)
+                return out
+        import cv2
+
+        return cv2.cvtColor(self.region(x0, y0, x1, y1), cv2.COLOR_RGB2GRAY)
+
+    def scatter(self, ys: NDArray, xs: NDArray, dest: NDArray, raw: NDArray, lin: NDArray,
+                lut: NDArray[np.float32]) -> bool:
+        """Convert the pixels (``ys``, ``xs``) (integer coordinates inside the frame) and store
+        them in row ``dest`` of ``raw`` (M, 3) uint8 and ``lin`` (M, 3) float32 (``lut`` of each
+        8-bit value): ``raw[dest] = pixels(ys, xs)``, ``lin[dest] = lut[raw[dest]]``, in one
+        compiled pass. False (nothing stored) where the frame is not planar YCbCr or a pixel
+        lies beyond a kept frame's region: the caller converts through :meth:`pixels` then."""
+        if self._planes is None:
+            return False
+        Y, U, V, sx, sy, ox, oy = self._planes
+        ys, xs = np.asarray(ys, np.int64) - oy, np.asarray(xs, np.int64) - ox
+        if len(ys) and (ys.min() < 0 or xs.min() < 0 or ys.max() >= Y.shape[0] or xs.max() >= Y.shape[1]):
+            return False
+        _scatter_samples(Y, U, V, ys, xs, np.asarray(dest, np.int64), sx, sy, self._coef, lut, raw, lin)
+        return True
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _scatter_samples(Y, U, V, ys, xs, dest, sx, sy, c, lut, raw, lin):  # pragma: no cover - compiled
+    # _yuv_to_rgb's arithmetic (float32 tables of the 256 sample values) for each listed pixel
+    ly, rvv, guu, gvv, buu = _yuv_tables(c)
+    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
+    for k in range(ys.size):
+        i, j = ys[k], xs[k]
+        yy = ly[Y[i, j]]
+        u = U[i // sy, j // sx]
+        v = V[i // sy, j // sx]
+        r = np.uint8(min(max(yy + rvv[v] + half, zero), top))
+        g = np.uint8(min(max(yy - guu[u] - gvv[v] + half, zero), top))
+        b = np.uint8(min(max(yy + buu[u] + half, zero), top))
+        d = dest[k]
+        raw[d, 0], raw[d, 1], raw[d, 2] = r, g, b
+        lin[d, 0], lin[d, 1], lin[d, 2] = lut[r], lut[g], lut[b]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _gray_samples(Y, U, V, i0, j0, sx, sy, c, out):  # pragma: no cover - compiled
+    # _yuv_to_rgb's arithmetic for the box from (i0, j0), then OpenCV's RGB -> gray of 8-bit
+    # values: (9798·R + 19235·G + 3735·B + 2^14) >> 15
+    ly, rvv, guu, gvv, buu = _yuv_tables(c)
+    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
+    H, W = out.shape
+    for r in range(H):
+        i = i0 + r
+        ci = i // sy
+        for q in range(W):
+            j = j0 + q
+            cj = j // sx
+            yy = ly[Y[i, j]]
+            u = U[ci, cj]
+            v = V[ci, cj]
+            R = np.int32(np.uint8(min(max(yy + rvv[v] + half, zero), top)))
+            G = np.int32(np.uint8(min(max(yy - guu[u] - gvv[v] + half, zero), top)))
+            B = np.int32(np.uint8(min(max(yy + buu[u] + half, zero), top)))
+            out[r, q] = np.uint8((R * 9798 + G * 19235 + B * 3735 + 16384) >> 15)
 
 
 def _convert_samples(Y, U, V, ys, xs, sx, sy, coef) -> NDArray[np.uint8]:

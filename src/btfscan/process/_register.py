@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -153,8 +154,19 @@ def _line_through(p: NDArray, q: NDArray) -> NDArray:
 
 
 def _intersect(l1: NDArray, l2: NDArray) -> NDArray:
-    x = np.cross(l1, l2)
-    return x[:2] / x[2]
+    """The intersection (2,) of two lines a·x + b·y + c = 0: ``np.cross(l1, l2)`` dehomogenised,
+    its products written out (the same float64 operations, without ``np.cross``'s overhead).
+
+    >>> _intersect(np.array([1.0, 0.0, -2.0]), np.array([0.0, 1.0, -3.0])).tolist()
+    [2.0, 3.0]
+    """
+    a0, a1, a2 = float(l1[0]), float(l1[1]), float(l1[2])
+    b0, b1, b2 = float(l2[0]), float(l2[1]), float(l2[2])
+    z = a0 * b1 - a1 * b0
+    if z == 0.0 or not np.isfinite(z):  # parallel lines: inf/nan as numpy divides
+        x = np.cross(l1, l2)
+        return x[:2] / x[2]
+    return np.array([(a1 * b2 - a2 * b1) / z, (a2 * b0 - a0 * b2) / z])
 
 
 def _hough_side(edges: NDArray, p: NDArray, q: NDArray, band: float) -> NDArray:
@@ -267,17 +279,16 @@ def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, insid
     # project segment ends onto the line
     p0 = p - (n @ p + line[2]) * n
     q0 = q - (n @ q + line[2]) * n
-    t = np.linspace(0.12, 0.88, n_samples)
+    t = _profile_positions(n_samples)
     base = p0[None, :] + t[:, None] * (q0 - p0)[None, :]
     s = np.arange(-half, half + 1e-9, 0.25)
     off = np.empty(len(base))
     ok = np.empty(len(base), np.bool_)
     _edge_crossings(np.ascontiguousarray(gray_f, np.float32), np.ascontiguousarray(base), n.astype(np.float64), s,
                     off, ok)
-    if ok.sum() < 10:
+    if np.count_nonzero(ok) < 10:
         return line
-    edge_pts = base + off[:, None] * n[None, :]
-    edge_pts, off = edge_pts[ok], off[ok]
+    edge_pts = (base + off[:, None] * n[None, :])[ok]
     # robust TLS fit
     keep = np.ones(len(edge_pts), bool)
     for _ in range(2):
@@ -287,10 +298,33 @@ def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, insid
         _, vecs = np.linalg.eigh(d0.T @ d0)
         nn = vecs[:, 0]  # normal: the direction of least spread
         dist = (edge_pts - c) @ nn
-        keep = np.abs(dist) < max(3 * 1.4826 * np.median(np.abs(dist[keep])), 0.3)
-        if keep.sum() < 10:
+        keep = np.abs(dist) < max(3 * 1.4826 * _median(np.abs(dist[keep])), 0.3)
+        if np.count_nonzero(keep) < 10:
             break
     return np.array([nn[0], nn[1], -nn @ c])
+
+
+@functools.lru_cache(maxsize=8)
+def _profile_positions(n: int) -> NDArray[np.float64]:
+    """Where along a side its profiles lie: ``np.linspace(0.12, 0.88, n)`` (read-only, made once)."""
+    t = np.linspace(0.12, 0.88, n)
+    t.setflags(write=False)
+    return t
+
+
+def _median(a: NDArray[np.float64]) -> float:
+    """``np.median`` of a non-empty 1-D array of finite floats: the same value (the middle order
+    statistic, or the mean of the two), without its general-purpose overhead.
+
+    >>> a = np.random.default_rng(1).random(37); b = a[:36]
+    >>> bool(_median(a) == np.median(a)), bool(_median(b) == np.median(b))
+    (True, True)
+    """
+    k = a.size // 2
+    if a.size % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2)
 
 
 def _blurred_window(gray: NDArray[np.uint8], pts: NDArray, *, sigma: float) -> tuple[NDArray[np.float32], tuple]:
@@ -583,6 +617,7 @@ def fit_sample_plane(
     tilt_max: float = 0.05,
     x0: SamplePlane | None = None,
     min_gain: float = 0.05,
+    workers: int = 1,
 ) -> PlaneFit:
     """Fit height and tilt of the sample plane by the PCA-compression criterion (ACCV 2012).
 
@@ -592,13 +627,14 @@ def fit_sample_plane(
     both within ``height_range`` and ±``tilt_max``. When the best residual is not at least
     ``min_gain`` (relative) below the residual of the border plane, the stack carries no
     alignment information (an untextured sample) and the prior ``x0`` is returned instead.
+    ``workers``: threads that build each evaluation's stack (parts of the frames each; the result
+    does not depend on it).
     """
     pitch = extent_mm / size
     x, y = texel_grid_mm(size, pitch)
     rs = [np.asarray(r, np.float64) for r, _ in poses]
     ts = [np.asarray(t, np.float64) for _, t in poses]
     dist_arr = None if dist is None else np.asarray(dist, np.float64)
-    n_eval = [0]
 
     # camera coordinates of the grid at z = 0 and the camera's z axis per frame: a plane's points
     # are A + z·r3, projected with OpenCV's model (k1 k2 p1 p2 k3) for all frames at once
@@ -613,29 +649,54 @@ def fit_sample_plane(
 
     cam = np.array([fx, fy, cx, cy, skew], np.float64)
 
-    def project_all(z: NDArray) -> NDArray:
-        out = np.empty((A.shape[0], A.shape[1], 2), np.float32)
-        _project_planes(A, r3, np.ascontiguousarray(z.ravel(), np.float64), dc, cam, out)
-        return out
+    def stack_part(z: NDArray, f0: int, f1: int, out: NDArray) -> None:
+        """Rows f0..f1 of the stack of the plane at heights ``z`` (frames are independent: the
+        parts run on threads, the compiled projection and OpenCV's remap release the GIL)."""
+        if vector_ok:
+            maps = np.empty((f1 - f0, A.shape[1], 2), np.float32)
+            _project_planes(A[f0:f1], r3[f0:f1], np.ascontiguousarray(z.ravel(), np.float64), dc, cam, maps)
+        else:
+            pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+            maps = [cv2.projectPoints(pts, r, t, K, dist_arr)[0].astype(np.float32)
+                    for r, t in zip(rs[f0:f1], ts[f0:f1])]
+        for i in range(f0, f1):
+            m = maps[i - f0].reshape(size, size, 2)
+            out[i] = cv2.remap(frames[i], m[..., 0], m[..., 1], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REFLECT).ravel()
+
+    parts = np.linspace(0, len(frames), max(1, min(int(workers), len(frames))) + 1).astype(int)
+    pool = ThreadPoolExecutor(len(parts) - 1, thread_name_prefix="btfscan-plane") if len(parts) > 2 else None
 
     def stack_for(p: NDArray) -> NDArray:
         z = -p[0] + p[1] * x + p[2] * y
         out = np.empty((len(frames), size * size), np.float32)
-        if vector_ok:
-            maps = project_all(z)
+        if pool is None:
+            stack_part(z, 0, len(frames), out)
         else:
-            pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
-            maps = [cv2.projectPoints(pts, r, t, K, dist_arr)[0].astype(np.float32) for r, t in zip(rs, ts)]
-        for i, f in enumerate(frames):
-            m = maps[i].reshape(size, size, 2)
-            out[i] = cv2.remap(f, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel()
+            for job in [pool.submit(stack_part, z, int(a), int(b), out) for a, b in zip(parts[:-1], parts[1:])]:
+                job.result()
         return out
 
     def cost(p: NDArray) -> float:
-        n_eval[0] += 1
         if abs(p[1]) > tilt_max or abs(p[2]) > tilt_max or not (height_range[0] <= p[0] <= height_range[1]):
             return 1.0 + abs(p[1]) + abs(p[2]) + abs(p[0])
         return pca_residual(stack_for(p), k)
+
+    try:
+        return _fit_plane(cost, pitch, height_range, x0, min_gain)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _fit_plane(residual, pitch: float, height_range: tuple[float, float], x0: SamplePlane | None,
+               min_gain: float) -> PlaneFit:
+    """:func:`fit_sample_plane`'s search on its ``residual`` (height, tilt_x, tilt_y) -> float."""
+    n_eval = [0]
+
+    def cost(p: NDArray) -> float:
+        n_eval[0] += 1
+        return residual(p)
 
     start = x0 or SamplePlane()
     hs = np.arange(height_range[0], height_range[1] + 1e-9, max(pitch / 4, 0.01))

@@ -9,6 +9,7 @@ a :class:`RegisteredSlice`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -179,12 +180,22 @@ def _point_pixels(px: FramePixels, pts: list[np.ndarray], box: tuple[int, int, i
     xs = np.clip(q[:, 0:1] + step, x0, x1 - 1)[:, None, :]
     ys = np.clip(q[:, 1:2] + step, y0, y1 - 1)[:, :, None]
     idx = ((ys - y0) * w + (xs - x0)).ravel()
-    rgb = px.pixels(idx // w + y0, idx % w + x0)
     raw = np.empty((y1 - y0, w, 3), np.uint8)
     lin = np.empty((y1 - y0, w, 3), np.float32)
-    raw.reshape(-1, 3)[idx] = rgb
-    lin.reshape(-1, 3)[idx] = linearize(rgb, response)
+    ry, rx = idx // w + y0, idx % w + x0
+    if not px.scatter(ry, rx, idx, raw.reshape(-1, 3), lin.reshape(-1, 3), _response_lut(response)):
+        rgb = px.pixels(ry, rx)
+        raw.reshape(-1, 3)[idx] = rgb
+        lin.reshape(-1, 3)[idx] = linearize(rgb, response)
     return lin, raw
+
+
+@functools.lru_cache(maxsize=4)
+def _response_lut(response: str) -> np.ndarray:
+    """The table :func:`~btfscan.process._photometric.linearize` looks each 8-bit value up in."""
+    lut = linearize(np.arange(256, dtype=np.uint8), response)
+    lut.setflags(write=False)
+    return lut
 
 
 @dataclass(frozen=True)
@@ -225,8 +236,7 @@ def _neighbour_geometry(px: FramePixels, k: int, cam: CameraModel, und: Undistor
     win = border_window(near, layout, cam, und)
     if win is not None:
         hint, x0, y0, x1, y1 = win
-        roi = und.region_from(lambda a, b, c, d: cv2.cvtColor(px.region(a, b, c, d), cv2.COLOR_RGB2GRAY),
-                              x0, y0, x1, y1)
+        roi = und.region_from(px.gray_region, x0, y0, x1, y1)
         try:
             d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint)
         except BtfscanError:

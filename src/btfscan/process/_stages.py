@@ -174,10 +174,11 @@ class PlaneFit:
 
 
 def plane_stage(inputs: CaptureInputs, selections: list, cam: CameraModel, cache: StageCache,
-                settings: ProcessSettings) -> PlaneFit:
+                settings: ProcessSettings, *, workers: int = 1) -> PlaneFit:
     """Height and tilt of the sample plane over a subset of the chosen frames (cached).
 
     ``selections``: the :class:`~btfscan.process._select.SliceSelection` of every slice.
+    ``workers``: threads that build the fit's stacks; the result does not depend on it.
     """
     rig, layout = inputs.rig, inputs.layout
     key = stage_key("plane", settings=settings.subset(PLANE_KEYS), select=[s.key for s in selections],
@@ -205,7 +206,8 @@ def plane_stage(inputs: CaptureInputs, selections: list, cam: CameraModel, cache
         fit = fit_sample_plane(frames, poses, cam.K, cam.dist, extent_mm=rig.board.crop_size_mm,
                                size=settings.plane_fit_size, k=settings.plane_pca_k,
                                height_range=settings.plane_height_range_mm,
-                               x0=SamplePlane(settings.plane_prior_height_mm), min_gain=settings.plane_min_gain)
+                               x0=SamplePlane(settings.plane_prior_height_mm), min_gain=settings.plane_min_gain,
+                               workers=workers)
         info = {"plane": fit.plane.to_dict(), "residual": fit.residual,
                 "residual_at_zero": fit.residual_at_zero, "evaluations": fit.evaluations,
                 "constrained": fit.constrained, "tilt_fitted": fit.tilt_fitted}

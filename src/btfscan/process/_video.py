@@ -96,10 +96,9 @@ def resolve_colour(stream, *, range: str = "auto", matrix: str = "auto", label: 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _yuv_to_rgb(Y, U, V, sx, sy, c, out):  # pragma: no cover - compiled
-    # R = ys·(Y − y0) + r_v·cs·(V − 128) + ½ and so on, in float32, each term from a table of the
-    # 256 sample values (the same products as computed per pixel), truncated into 0..255
-    H, W = Y.shape
+def _yuv_tables(c):  # pragma: no cover - compiled
+    # the terms of the YCbCr -> RGB sums for each of the 256 sample values, in float32:
+    # luma ys·(Y − y0), and r_v, g_u, g_v, b_u times cs·(C − 128)
     y0, ys, cs, rv, gu, gv, bu = c[0], c[1], c[2], c[3], c[4], c[5], c[6]
     ly = np.empty(256, np.float32)
     rvv = np.empty(256, np.float32)
@@ -113,6 +112,15 @@ def _yuv_to_rgb(Y, U, V, sx, sy, c, out):  # pragma: no cover - compiled
         guu[a] = gu * t
         gvv[a] = gv * t
         buu[a] = bu * t
+    return ly, rvv, guu, gvv, buu
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _yuv_to_rgb(Y, U, V, sx, sy, c, out):  # pragma: no cover - compiled
+    # R = ys·(Y − y0) + r_v·cs·(V − 128) + ½ and so on, in float32, each term from a table of the
+    # 256 sample values (the same products as computed per pixel), truncated into 0..255
+    H, W = Y.shape
+    ly, rvv, guu, gvv, buu = _yuv_tables(c)
     half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
     for i in range(H):
         ci = i // sy
