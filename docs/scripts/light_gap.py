@@ -3,6 +3,8 @@
     .venv/bin/python docs/scripts/light_gap.py run --work DIR            # the captures (resumable)
     .venv/bin/python docs/scripts/light_gap.py amplify --work DIR        # the same error, two labellings
     .venv/bin/python docs/scripts/light_gap.py table --work DIR --docs docs/lights.md
+    .venv/bin/python docs/scripts/light_gap.py run --full-length --work DIR [--pairs wood01:90:0 ...]
+    .venv/bin/python docs/scripts/light_gap.py table --full-length --work DIR --docs docs/lights.md
 
 ``run``: for each material, arm offset α and seed, two small captures of ``btfscan simulate``
 (480×270, 4 s a slice at 15 fps, a 16² truth reference, the light calibration recording) that
@@ -24,6 +26,14 @@ seed added to both; reconstructed and scored as ``end_to_end`` does. The loss di
 
 ``table``: the tables and the paired statistics, printed, and written into ``--docs`` between
 ``<!-- light-gap:start -->`` and ``<!-- light-gap:end -->``.
+
+``--full-length``: the same pairs at the simulator's and the processing's defaults (8 × 900 frames
+at 1280×720, ``ProcessSettings()``), a 16² truth reference; results under ``DIR/full/`` (the small
+mode's are not touched), the pairs in the order of ``FULL_PAIRS`` unless ``--pairs
+MATERIAL:α:SEED ...`` is given; ``table --full-length`` writes between
+``<!-- light-gap-full:start -->`` and ``<!-- light-gap-full:end -->``. A full capture is ≈ 1 GB
+and is deleted as soon as it is scored (≈ 3 minutes a capture on an idle 2-core machine, 5–13
+minutes under a load average of 4–8).
 
 Uses the public API only. Captures run one at a time (the machine is shared); a capture took
 2–4 minutes on two cores shared under a load average of ≈ 12 (≈ 40 s idle; simulate ≈ 25 s, process 35–45 s,
@@ -51,6 +61,11 @@ LED_ERRORS = {"led_elevation_offset_deg": (1.0, -1.0), "led_azimuth_offset_deg":
               "arm_offset_error_deg": 0.3}
 RIGS = ("nominal", "led-errors")
 START, END = "<!-- light-gap:start -->", "<!-- light-gap:end -->"
+FULL_START, FULL_END = "<!-- light-gap-full:start -->", "<!-- light-gap-full:end -->"
+# the full-length pairs (material, α, seed) in the order they are run
+FULL_PAIRS = (("leather01", 90.0, 0), ("fabric38", 90.0, 0), ("wood01", 45.0, 0), ("leather01", 45.0, 0),
+              ("fabric38", 45.0, 0), ("leather01", 90.0, 1), ("fabric38", 90.0, 1), ("wood01", 45.0, 1),
+              ("wood01", 90.0, 0), ("wood01", 90.0, 1), ("wood01", 90.0, 2))
 
 
 def runs(materials, alphas, seeds, extra_alpha_materials):
@@ -67,7 +82,7 @@ def key(material, alpha, seed, rig):
     return f"{material}-a{alpha:g}-s{seed}-{rig}"
 
 
-def run_one(work: Path, material: str, alpha: float, seed: int, rig: str) -> dict:
+def run_one(work: Path, material: str, alpha: float, seed: int, rig: str, *, full: bool = False) -> dict:
     from btfscan.process import ProcessSettings, process_capture
     from btfscan.simulate import GantrySettings, simulate
     from btfscan.studies import end_to_end, process_accuracy
@@ -85,12 +100,17 @@ def run_one(work: Path, material: str, alpha: float, seed: int, rig: str) -> dic
         (e2e / "reference-area.zarr").symlink_to((ref / "reference-area.zarr").resolve())
     t = {}
     t0 = time.perf_counter()
-    settings = GantrySettings(seconds_per_slice=4, fps=15, resolution=(480, 270), truth_size=16, seed=seed,
-                              arm_offset_deg=alpha, workers=2, **(LED_ERRORS if rig == "led-errors" else {}))
+    leds = LED_ERRORS if rig == "led-errors" else {}
+    if full:  # the simulator's and the processing's defaults: 8 × 900 frames at 1280×720
+        settings = GantrySettings(truth_size=16, seed=seed, arm_offset_deg=alpha, workers=2, **leds)
+        process_settings = ProcessSettings()
+    else:
+        settings = GantrySettings(seconds_per_slice=4, fps=15, resolution=(480, 270), truth_size=16, seed=seed,
+                                  arm_offset_deg=alpha, workers=2, **leds)
+        process_settings = ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48)
     cap = simulate(material, tmp / "cap", settings=settings, progress=False)
     t["simulate_s"] = time.perf_counter() - t0
-    s = process_capture(cap, tmp / "s.zarr", settings=ProcessSettings(plane_frames_per_slice=4, plane_fit_size=48),
-                        progress=False)
+    s = process_capture(cap, tmp / "s.zarr", settings=process_settings, progress=False)
     t["process_s"] = time.perf_counter() - t0 - t["simulate_s"]
     acc = process_accuracy(cap, s)
     r = end_to_end(cap, s, e2e, method=METHODS[0], methods=METHODS[1:])
@@ -102,6 +122,7 @@ def run_one(work: Path, material: str, alpha: float, seed: int, rig: str) -> dic
     for name in ("processed-small.zarr", "sparse-rig.zarr"):
         shutil.move(str(e2e / name), str(keep / name))
     out = {"material": material, "alpha": alpha, "seed": seed, "rig": rig, "times": t,
+           "full_length": full, "resolution": list(settings.resolution),
            **{x: acc[x] for x in ("theta_i_rms_deg", "phi_i_rms_deg", "light_angle_rms_deg")},
            "led_elevation_errors_deg": acc.get("led_elevation_errors_deg"),
            "led_azimuth_errors_deg": acc.get("led_azimuth_errors_deg"),
@@ -110,19 +131,33 @@ def run_one(work: Path, material: str, alpha: float, seed: int, rig: str) -> dic
     return out
 
 
+def _pair_arg(text: str) -> tuple[str, float, int]:
+    try:
+        m, alpha, seed = text.split(":")
+        return m, float(alpha), int(seed)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MATERIAL:ALPHA:SEED, e.g. wood01:90:0")
+
+
 def cmd_run(a) -> None:
     from btfscan import BtfscanError
 
-    work = Path(a.work)
+    work = Path(a.work) / "full" if a.full_length else Path(a.work)
     (work / "results").mkdir(parents=True, exist_ok=True)
-    for material, alpha, seed in runs(a.materials, a.alphas, a.seeds, a.extra_alpha_materials):
+    if a.pairs:
+        order = a.pairs
+    elif a.full_length:
+        order = FULL_PAIRS
+    else:
+        order = runs(a.materials, a.alphas, a.seeds, a.extra_alpha_materials)
+    for material, alpha, seed in order:
         for rig in RIGS:
             f = work / "results" / f"{key(material, alpha, seed, rig)}.json"
             if f.exists():
                 continue
             t0 = time.perf_counter()
             try:
-                r = run_one(work, material, alpha, seed, rig)
+                r = run_one(work, material, alpha, seed, rig, full=a.full_length)
             except BtfscanError as exc:  # reported, and tried again on the next call
                 print(f"{f.stem}: failed: {exc}", file=sys.stderr, flush=True)
                 if rig == RIGS[0]:
@@ -130,7 +165,8 @@ def cmd_run(a) -> None:
                 continue
             f.write_text(json.dumps(r, indent=1))
             g = {m: round(v["psnr_gap_rig_db"], 3) for m, v in r["by_method"].items()}
-            print(f"{f.stem}: gap vs this rig's sparse {g}, light RMS {r['light_angle_rms_deg']:.3f}°, "
+            print(f"{time.strftime('%H:%M:%S')} {f.stem}: gap vs this rig's sparse {g}, "
+                  f"light RMS {r['light_angle_rms_deg']:.3f}°, "
                   f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
 
@@ -327,13 +363,76 @@ def table(work: Path) -> str:
     return "\n".join(lines)
 
 
+def _stat(v) -> str:
+    mu, se = _mean_se(v)
+    if len(v) < 2:
+        return f"{mu:+.3f} dB (1 pair)"
+    return f"{mu:+.3f} ± {se:.3f} dB ({len(v)} pairs, {mu / se:+.1f} SE)" if se > 0 else f"{mu:+.3f} dB"
+
+
+def table_full(work: Path) -> str:
+    """The full-length pairs: one row a pair, the paired differences overall, per material and per α."""
+    res = _results(work / "full")
+    lines = ["Rows written by `docs/scripts/light_gap.py --full-length` (8 × 900 frames at 1280×720, "
+             "`ProcessSettings()`, 16² area reference; measured light directions on both rigs; gap dB = this "
+             "rig's ideal sparse path minus the processed one, `psnr_gap_rig_db`; \"vs nominal sparse\" = the "
+             "difference of `psnr_gap_db`, against the nominal rig's sparse path).", "",
+             "| material | α ° | seed | light angle RMS °: nominal / LED errors | θi / φi RMS ° with LED errors "
+             "| texels vs ideal, rel. RMS %: nominal / LED errors | `additive` gap dB: nominal / LED errors / "
+             "difference | `model` gap dB: nominal / LED errors / difference | vs nominal sparse, difference dB: "
+             "`additive` / `model` |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    groups: dict = {}  # (kind, label, method) -> paired differences
+
+    def add(kind, label, m, v):
+        groups.setdefault((kind, label, m), []).append(v)
+
+    pairs = sorted(_pairs(res), key=lambda p: (p[0]["material"], -p[0]["alpha"], p[0]["seed"]))
+    rms = []
+    for nom, led in pairs:
+        cells, plain = [], []
+        rms += [nom["light_angle_rms_deg"], led["light_angle_rms_deg"]]
+        for m in METHODS:
+            g0, g1 = nom["by_method"][m]["psnr_gap_rig_db"], led["by_method"][m]["psnr_gap_rig_db"]
+            p = led["by_method"][m]["psnr_gap_db"] - nom["by_method"][m]["psnr_gap_db"]
+            plain.append(f"{p:+.3f}")
+            cells.append(f"{g0:.2f} / {g1:.2f} / {g1 - g0:+.3f}")
+            for kind, label in (("all", "all"), ("material", nom["material"]), ("alpha", f"α {nom['alpha']:g}°")):
+                add(kind, label, m, g1 - g0)
+            add("plain", "all", m, p)
+        lines.append(f"| {nom['material']} | {nom['alpha']:g} | {nom['seed']} | {nom['light_angle_rms_deg']:.3f} / "
+                     f"{led['light_angle_rms_deg']:.3f} | {led['theta_i_rms_deg']:.3f} / {led['phi_i_rms_deg']:.3f} | "
+                     f"{100 * nom['image_rel_rms_rig']:.2f} / {100 * led['image_rel_rms_rig']:.2f} | {cells[0]} | "
+                     f"{cells[1]} | {' / '.join(plain)} |")
+    if not pairs:
+        return "\n".join(lines)
+    lines += ["", f"Light angle RMS over the {len(rms)} captures: {min(rms):.3f}–{max(rms):.3f}° "
+              f"(≤ 0.3° in {sum(r <= 0.3 for r in rms)} of {len(rms)}).", "",
+              "Paired difference of the gap (LED errors − nominal rig), mean ± standard error over the pairs "
+              "(and the mean in standard errors):", ""]
+    for m in METHODS:
+        d = groups[("all", "all", m)]
+        parts = [f"all {_stat(d)}, larger with LED errors in {sum(x > 0 for x in d)} of {len(d)}"]
+        for kind in ("material", "alpha"):
+            parts += [f"{label} {_stat(v)}" for (k, label, mm), v in sorted(groups.items()) if k == kind and mm == m]
+        parts.append(f"against the nominal rig's sparse path {_stat(groups[('plain', 'all', m)])}")
+        lines.append(f"* `{m}`: " + "; ".join(parts))
+    times = [r["times"][x] for r in res.values() for x in ("simulate_s", "process_s", "end_to_end_s")]
+    n = len(res)
+    lines += ["", f"Per capture, mean over {n}: simulate {np.mean(times[0::3]):.0f} s, process "
+              f"{np.mean(times[1::3]):.0f} s, end to end (both methods) {np.mean(times[2::3]):.0f} s (a shared 2-core "
+              "machine)."]
+    return "\n".join(lines)
+
+
 def cmd_table(a) -> None:
-    body = table(Path(a.work))
+    body = table_full(Path(a.work)) if a.full_length else table(Path(a.work))
     print(body)
     if a.docs:
         from btfscan.io import write_markdown_block
 
-        write_markdown_block(a.docs, body, start=START, end=END)
+        start, end = (FULL_START, FULL_END) if a.full_length else (START, END)
+        write_markdown_block(a.docs, body, start=start, end=end)
 
 
 def main(argv=None) -> None:
@@ -348,6 +447,11 @@ def main(argv=None) -> None:
             q.add_argument("--alphas", nargs="+", type=float, default=[90.0, 45.0],
                            help="arm offsets; the first for every material, the others for --extra-alpha-materials")
             q.add_argument("--extra-alpha-materials", nargs="+", default=["wood01"])
+            q.add_argument("--pairs", nargs="+", type=_pair_arg, metavar="MATERIAL:ALPHA:SEED",
+                           help="these pairs, in this order, instead of the ones above")
+        if name in ("run", "table"):
+            q.add_argument("--full-length", action="store_true",
+                           help="8 × 900 frames at 1280×720 and the default processing; results under DIR/full/")
         if name == "table":
             q.add_argument("--docs", help="write the tables into this page (e.g. docs/lights.md)")
     a = p.parse_args(argv)
