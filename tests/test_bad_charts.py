@@ -54,18 +54,25 @@ def test_covered_chart_is_refused(tmp_path):
 
 def test_overexposed_chart_is_named(tmp_path):
     """A capture overexposed by 2 EV: the chart's light patches sit at or over the clipping level in
-    every frame, so no colour matrix fits them well (ΔE2000 ≈ 11 after the best one, 0.5-1.5 for a
-    well exposed chart). The slice set is written, with a warning naming the chart file and the
-    remaining colour error (before this check the poor fit passed without a word), next to the
-    slices' clipping warnings."""
+    (nearly) every frame. They are left out of the colour fit and named in a warning that names the
+    chart file; the matrix is fitted on the other patches, well (a median over the few frames where a
+    light patch is just short of clipping would pull the fit to ΔE2000 ≈ 11), next to the slices'
+    clipping warnings."""
     from btfscan.io import open_imageset
+    from btfscan.process import CHART_MIN_READABLE
 
     cap = _capture(tmp_path, exposure_compensation_ev=1.333)
     prov = open_imageset(_process(cap, tmp_path / "s.zarr")).provenance
     chart = [w for w in prov["warnings"] if w.startswith(f"{cap / 'targets' / 'chart.toml'}: ")]
-    assert len(chart) == 1 and "the colour chart fits poorly" in chart[0], prov["warnings"]
-    de = float(re.search(r"mean ΔE2000 ([\d.]+) after the best 3×3 colour matrix", chart[0]).group(1))
-    assert de > 5.0 and de == pytest.approx(prov["delta_e2000_mean"], abs=0.05)  # the correction's own error
+    assert len(chart) == 1, prov["warnings"]
+    m = re.search(r": patches (.+) saturated or unreadable in more than (\d+)% of the grid frames; "
+                  r"colour matrix fitted on the other (\d+) \(", chart[0])
+    assert m, chart[0]
+    named = m.group(1).split(", ")
+    assert {"white 9.5 (.05 D)", "yellow"} <= set(named) and int(m.group(3)) == 24 - len(named)
+    assert int(m.group(2)) == round(100 * (1 - CHART_MIN_READABLE))
+    assert "lower the exposure" in chart[0]
+    assert prov["delta_e2000_mean"] < 5.0  # the fit on the readable patches: no "fits poorly" warning
     clipped = [w for w in prov["warnings"] if "the video is overexposed throughout" in w]
     assert len(clipped) >= 4, prov["warnings"]
 

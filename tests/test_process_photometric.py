@@ -8,7 +8,9 @@ import pytest
 
 from btfscan import BtfscanError
 from btfscan.process import (
+    CHART_MIN_READABLE,
     StageCache,
+    chart_medians,
     compensation_factor,
     delta_e2000,
     fit_colour_matrix,
@@ -88,6 +90,37 @@ def test_colour_matrix_and_delta_e():
 
     lab = np.array([[50.0, 2.6772, -79.7751], [50.0, 0.0, -82.7485]])
     assert colour.delta_E(lab[0], lab[1], method="CIE 2000") == pytest.approx(2.0425, abs=1e-4)
+
+
+def test_chart_medians_leave_out_rarely_readable_patches():
+    rng = np.random.default_rng(4)
+    ref = rng.uniform(0.05, 0.9, (24, 3))
+    A = np.array([[0.9, 0.08, 0.01], [0.02, 0.97, 0.01], [0.0, 0.04, 0.99]])
+    true = ref @ np.linalg.inv(A).T
+    n = 40
+    readings = true[None] * (1 + rng.normal(0, 0.002, (n, 24, 3)))
+    # patch 5 readable in 3 of 40 frames, and read 4 % low in its weakest channel there (what the frames just
+    # short of clipping give); patch 9 readable in exactly the minimum share; patch 11 never
+    weak = int(np.argmin(true[5]))
+    readings[3:, 5] = np.nan
+    readings[:3, 5, weak] *= 0.96
+    k = int(np.ceil(CHART_MIN_READABLE * n))
+    readings[k:, 9] = np.nan
+    readings[:, 11] = np.nan
+    med, ok = chart_medians(readings)
+    assert med.shape == (24, 3) and ok.shape == (24,)
+    assert ok.tolist() == [i not in (5, 11) for i in range(24)]
+    assert np.isnan(med[[5, 11]]).all() and np.isfinite(med[ok]).all()
+    assert np.allclose(med[9], np.median(readings[:k, 9], axis=0))
+    # the fit without the rare patch is closer to the camera's true matrix than with its biased median
+    M_rule = fit_colour_matrix(med[ok], ref[ok])
+    every = np.all(np.isfinite(readings), axis=2).any(axis=0)
+    M_all = fit_colour_matrix(np.nanmedian(readings[:, every], axis=0), ref[every])
+    assert np.abs(M_rule - A).max() < 0.5 * np.abs(M_all - A).max()
+    # min_readable=0 keeps every patch read at least once; bad shapes are refused
+    assert chart_medians(readings, min_readable=0.0)[1].tolist() == [i != 11 for i in range(24)]
+    with pytest.raises(ValueError, match="n_frames, n_patches, 3"):
+        chart_medians(readings[..., :2])
 
 
 def test_stage_cache_keys_and_atomicity(tmp_path):

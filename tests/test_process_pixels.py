@@ -153,3 +153,51 @@ def test_gray_regions_and_scattered_samples_are_the_whole_frames_values(fmt, col
     np.testing.assert_array_equal(lin[dest], linearize(full[ys, xs], "srgb"))
     assert not kept.scatter(np.array([0]), np.array([0]), np.array([0]), raw, lin, lut)  # beyond its region
     assert not FramePixels(full, colour).scatter(ys, xs, dest, raw, lin, lut)  # an RGB frame: not planar
+
+
+@pytest.mark.parametrize("fmt", ["yuv420p", "yuv422p", "yuv444p"])
+def test_gray_at_bilinear_taps_is_the_whole_frames_gray_there_and_zero_elsewhere(fmt):
+    import cv2
+
+    colour = VideoColour("limited", "bt709")
+    fr = _frame(fmt=fmt, seed=5)
+    gray = cv2.cvtColor(frame_rgb(fr, colour), cv2.COLOR_RGB2GRAY)
+    px = FramePixels(fr, colour)
+    x0, y0, x1, y1 = 5, 3, 50, 33
+    rng = np.random.default_rng(3)
+    taps = np.column_stack([rng.integers(x0 - 2, x1 + 1, 60), rng.integers(y0 - 2, y1 + 1, 60)]).astype(np.int16)
+    want = np.zeros((y1 - y0, x1 - x0), bool)
+    for tx, ty in taps.astype(int):  # the 2 × 2 pixels from each tap, clamped into the box
+        for dy in (0, 1):
+            for dx in (0, 1):
+                want[min(max(ty + dy - y0, 0), y1 - y0 - 1), min(max(tx + dx - x0, 0), x1 - x0 - 1)] = True
+    got = px.gray_taps(taps, x0, y0, x1, y1)
+    np.testing.assert_array_equal(got[want], gray[y0:y1, x0:x1][want])
+    assert not got[~want].any() and want.sum() < want.size
+    np.testing.assert_array_equal(px.gray_taps(taps - np.array([x0, y0], np.int16), x0, y0, x1, y1, relative=True),
+                                  got)
+    assert FramePixels(frame_rgb(fr, colour), colour).gray_taps(taps, x0, y0, x1, y1) is None  # not planar
+    kept = FramePixels(StoredFrame.from_frame(fr, (10, 6, 40, 30)), colour)
+    assert kept.gray_taps(taps, x0, y0, x1, y1) is None  # the box leaves its region
+    inner = kept.gray_taps(taps, 12, 8, 38, 28)  # inside it: the whole frame's values at the taps
+    sub = np.zeros((20, 26), bool)
+    for tx, ty in taps.astype(int):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                sub[min(max(ty + dy - 8, 0), 19), min(max(tx + dx - 12, 0), 25)] = True
+    np.testing.assert_array_equal(inner[sub], gray[8:28, 12:38][sub])
+
+
+@pytest.mark.parametrize("fmt", ["yuv420p", "yuv444p"])
+def test_a_linearised_region_is_the_table_look_up_of_the_converted_region(fmt):
+    from btfscan.process import linearize
+
+    colour = VideoColour("limited", "bt709")
+    fr = _frame(fmt=fmt, seed=6)
+    lut = linearize(np.arange(256, dtype=np.uint8), "srgb")
+    for px in (FramePixels(fr, colour), FramePixels(StoredFrame.from_frame(fr, (10, 6, 40, 30)), colour),
+               FramePixels(frame_rgb(fr, colour), colour)):
+        for box in [(0, 0, 54, 37), (11, 7, 39, 29), (3, 1, 9, 4)]:  # inside and beyond a kept region
+            got = px.linear_region(*box, lut)
+            assert got.dtype == np.float32
+            np.testing.assert_array_equal(got, linearize(px.region(*box), "srgb"))

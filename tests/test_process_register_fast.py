@@ -49,3 +49,67 @@ def test_linearize_with_a_scale_is_the_scaled_linearisation(response):
         np.testing.assert_array_equal(linearize(a, response, scale=scale), linearize(a, response) * scale)
     rgb = np.stack([a, a[::-1], a.T], axis=-1)
     np.testing.assert_array_equal(linearize(rgb, response, scale=255.0)[..., 1], linearize(a[::-1], response) * 255.0)
+
+
+def _band_only(img, idx):
+    out = np.zeros_like(img)
+    out.reshape(-1)[idx] = img.reshape(-1)[idx]
+    return out
+
+
+@pytest.mark.parametrize("theta_v,phi_v", [(30, 40), (65, 200)])
+def test_the_seeded_search_on_the_hints_band_alone_is_the_same_as_on_the_whole_image(theta_v, phi_v):
+    from btfscan.process import BeyondBand, hint_band
+
+    gray, truth = _view(theta_v, phi_v)
+    rng = np.random.default_rng(2)
+    for shift in (0.0, 1.0, 2.5):
+        hint = truth + shift * rng.normal(size=(4, 2)) / np.sqrt(2)
+        idx = hint_band(hint, gray.shape)
+        assert np.all(np.diff(idx) > 0) and 0.02 < idx.size / gray.size < 0.5  # sorted, a thin band
+        whole = detect_border(gray, LAYOUT, K, hint=hint)
+        band = detect_border(_band_only(gray, idx), LAYOUT, K, hint=hint, band_only=True)
+        np.testing.assert_array_equal(band.corners, whole.corners)  # bit for bit
+        np.testing.assert_array_equal(band.lines, whole.lines)
+    # the first pass moving a side further than the band allows: the caller is told to give it all
+    moved = truth + np.array([0.0, 4.5])
+    with pytest.raises(BeyondBand):
+        detect_border(_band_only(gray, hint_band(moved, gray.shape)), LAYOUT, K, hint=moved, band_only=True)
+    with pytest.raises(BeyondBand):  # a hint corner outside the image
+        detect_border(gray, LAYOUT, K, hint=truth - truth[0] + [-3.0, 10.0], band_only=True)
+
+
+def test_the_hints_band_lists_every_pixel_near_its_sides():
+    from btfscan.process import hint_band
+
+    hint = np.array([[40.3, 30.2], [150.7, 42.9], [139.1, 151.4], [31.8, 140.6]])
+    shape = (190, 200)
+    idx = hint_band(hint, shape)
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    pts = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
+    near = np.zeros(pts.shape[0], bool)
+    side = np.min(np.hypot(*(np.roll(hint, -1, axis=0) - hint).T))
+    r = max(3.0, 0.015 * side) + 7.0  # the profiles' reach, the bilinear taps and the allowed move
+    for p, q in zip(hint, np.roll(hint, -1, axis=0)):
+        t = np.clip((pts - p) @ (q - p) / ((q - p) @ (q - p)), 0, 1)
+        near |= np.hypot(*(pts - (p + t[:, None] * (q - p))).T) <= r
+    assert set(np.flatnonzero(near)) <= set(idx.tolist())
+    assert idx.size < 2.2 * near.sum()  # and not much more
+    assert hint_band(hint, (5, 5)).size == 0  # far from a small image: none
+
+
+def test_the_projection_map_as_two_planes_is_the_same_map():
+    from btfscan.process import SamplePlane, projection_map
+
+    rv, tv = look_at_pose(40, 120, 250.0)
+    dist = np.array([-0.2, 0.1, 0.001, -0.001, 0.0])
+    for size, exact in [(300, False), (24, False), (64, True)]:
+        kw = dict(size=size, pitch_mm=0.1, plane=SamplePlane(0.3, 0.01, -0.02), exact=exact)
+        pm = projection_map(rv, tv, K, dist, **kw)
+        x, y = projection_map(rv, tv, K, dist, planes=True, **kw)
+        np.testing.assert_array_equal(x, pm[..., 0])
+        np.testing.assert_array_equal(y, pm[..., 1])
+        assert x.flags.c_contiguous and x.dtype == np.float32
+        img = np.random.default_rng(0).random((H, W, 3)).astype(np.float32)
+        np.testing.assert_array_equal(cv2.remap(img, x, y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT),
+                                      cv2.remap(img, pm, None, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT))

@@ -4,6 +4,7 @@
     .venv/bin/python docs/scripts/light_gap.py amplify --work DIR        # the same error, two labellings
     .venv/bin/python docs/scripts/light_gap.py table --work DIR --docs docs/lights.md
     .venv/bin/python docs/scripts/light_gap.py run --full-length --work DIR [--pairs wood01:90:0 ...]
+    .venv/bin/python docs/scripts/light_gap.py swap --work DIR/full      # each pair's errors on the other rig
     .venv/bin/python docs/scripts/light_gap.py table --full-length --work DIR --docs docs/lights.md
 
 ``run``: for each material, arm offset α and seed, two small captures of ``btfscan simulate``
@@ -23,6 +24,14 @@ from the two measured elevations). For each pair: the nominal capture's processi
 (processed minus ideal texels) added to the ideal texels of both rigs, and 5 % RMS noise of a fixed
 seed added to both; reconstructed and scored as ``end_to_end`` does. The loss difference
 (LED errors − nominal) is what the amplification alone predicts for the gap difference.
+
+``swap``: the same question with the whole processing error. Each capture's errors, its images' labels
+minus their true directions and its texels minus the ideal ones, are put on the other rig of its pair
+(the image of the same slice nearest in φv) and scored there: the difference from the gap on its own
+rig is what the rigs' directions make of the same errors, and the gap difference minus it is what is
+left for the processing, once with each capture's errors. Also each capture's gap with its global
+colour and exposure error taken out (the processed texels times one gain a colour channel, the ratio
+of the ideal texels' mean to theirs). ``--full-length`` pairs: ``swap --work DIR/full``.
 
 ``table``: the tables and the paired statistics, printed, and written into ``--docs`` between
 ``<!-- light-gap:start -->`` and ``<!-- light-gap:end -->``.
@@ -113,6 +122,10 @@ def run_one(work: Path, material: str, alpha: float, seed: int, rig: str, *, ful
     s = process_capture(cap, tmp / "s.zarr", settings=process_settings, progress=False)
     t["process_s"] = time.perf_counter() - t0 - t["simulate_s"]
     acc = process_accuracy(cap, s)
+    from btfscan.io import open_imageset
+
+    prov = open_imageset(s).provenance  # the colour fit, kept: the gap's largest share on some materials
+    colour = {x: prov.get(x) for x in ("colour_matrix", "delta_e2000_mean", "delta_e2000_before_mean")}
     r = end_to_end(cap, s, e2e, method=METHODS[0], methods=METHODS[1:])
     t["end_to_end_s"] = time.perf_counter() - t0 - t["simulate_s"] - t["process_s"]
     if not (ref / "reference-area.zarr").exists():
@@ -124,11 +137,21 @@ def run_one(work: Path, material: str, alpha: float, seed: int, rig: str, *, ful
     out = {"material": material, "alpha": alpha, "seed": seed, "rig": rig, "times": t,
            "full_length": full, "resolution": list(settings.resolution),
            **{x: acc[x] for x in ("theta_i_rms_deg", "phi_i_rms_deg", "light_angle_rms_deg")},
+           "exposure_residual_pct": acc.get("exposure_residual_pct"), **colour,
+           "chart_min_readable": _chart_rule(),
            "led_elevation_errors_deg": acc.get("led_elevation_errors_deg"),
            "led_azimuth_errors_deg": acc.get("led_azimuth_errors_deg"),
            "image_rel_rms_rig": r["image_rel_rms_rig"], "by_method": r["by_method"]}
     shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _chart_rule() -> float | None:
+    """The processing's rule for chart patches (the least share of grid frames a patch must be readable in
+    to enter the colour fit); None for a processing that took every patch read at least once."""
+    import btfscan.process
+
+    return getattr(btfscan.process, "CHART_MIN_READABLE", None)
 
 
 def _pair_arg(text: str) -> tuple[str, float, int]:
@@ -271,6 +294,74 @@ def cmd_amplify(a) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _label_errors(processed, ideal) -> np.ndarray:
+    """Each image's label minus its true direction (θi, φi, θv, φv; azimuths wrapped to ±180°)."""
+    from btfscan.geometry import circular_difference
+
+    d = np.asarray(processed.directions, np.float64) - np.asarray(ideal.directions, np.float64)
+    for c in (1, 3):
+        d[:, c] = circular_difference(processed.directions[:, c], ideal.directions[:, c])
+    return d
+
+
+def cmd_swap(a) -> None:
+    """Each capture's whole processing error, its labels' errors and its texels' error field, on the other
+    rig of its pair: what the rigs' geometry alone makes of the same errors, and what is left."""
+    from btfscan.io import open_imageset
+
+    work = Path(a.work)
+    res = _results(work)
+    f = work / "swap.json"
+    out = json.loads(f.read_text()) if f.exists() else {}
+    tmp = work / "tmp" / "swap"
+    tmp.mkdir(parents=True, exist_ok=True)
+    for nom, led in _pairs(res):
+        k = f"{nom['material']}-a{nom['alpha']:g}-s{nom['seed']}"
+        matrices = {r: np.asarray(x["colour_matrix"]) for r, x in zip(RIGS, (nom, led)) if "colour_matrix" in x}
+        done = out.get(k, {}).get("additive", {})
+        if "led-errors_gap_gains_removed_db" in done and (len(matrices) < 2 or
+                                                         "led-errors_gap_mean_colour_matrix_db" in done):
+            continue
+        t0 = time.perf_counter()
+        ref = work / "ref" / f"{nom['material']}-s{nom['seed']}" / "reference-area.zarr"
+        sets, cleans = {}, {}
+        for r in RIGS:
+            kd = work / "keep" / key(nom["material"], nom["alpha"], nom["seed"], r)
+            ideal, proc = open_imageset(kd / "sparse-rig.zarr"), open_imageset(kd / "processed-small.zarr")
+            I = _stack(ideal)
+            sets[r] = (ideal, I, _stack(proc) - I, _label_errors(proc, ideal))
+        row = {"additive": {}}
+        for r, (ideal, I, _, _) in sets.items():
+            cleans[r] = _score(tmp, I, ideal.directions, ideal, ref, "additive", "clean")
+        for src, dst in (("nominal", "led-errors"), ("led-errors", "nominal")):
+            ideal, I, _, _ = sets[dst]
+            _, _, field, lab = sets[src]
+            to = _match(ideal, sets[src][0])
+            d = np.asarray(ideal.directions, np.float64) + lab[to]
+            d[:, [1, 3]] %= 360.0
+            row["additive"][f"{src}_errors_on_{dst}_rig_db"] = cleans[dst] - _score(tmp, I + field[to], d, ideal, ref,
+                                                                                    "additive", "swapped")
+        for r, (ideal, I, field, lab) in sets.items():
+            # the capture's own gap with one gain a colour channel taken out (its global colour and exposure error)
+            P = I + field
+            d = np.asarray(ideal.directions, np.float64) + lab
+            d[:, [1, 3]] %= 360.0
+            gains = I.mean(axis=(0, 1, 2)) / P.mean(axis=(0, 1, 2))
+            row["additive"][f"{r}_channel_gains"] = gains.tolist()
+            row["additive"][f"{r}_gap_gains_removed_db"] = cleans[r] - _score(tmp, P * gains, d, ideal, ref,
+                                                                              "additive", "gains")
+            if len(matrices) == 2:  # both captures' images with the pair's mean colour matrix instead of their own
+                T = (matrices["nominal"] + matrices["led-errors"]) / 2 @ np.linalg.inv(matrices[r])
+                row["additive"][f"{r}_gap_mean_colour_matrix_db"] = cleans[r] - _score(tmp, P @ T.T, d, ideal, ref,
+                                                                                       "additive", "matrix")
+        row["seconds"] = time.perf_counter() - t0
+        out[k] = row
+        f.write_text(json.dumps(out, indent=1))
+        print(f"{k}: " + ", ".join(f"{n} {v:.3f} dB" for n, v in row["additive"].items() if n.endswith("_db")) +
+              f" ({row['seconds']:.0f} s)", file=sys.stderr, flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # table
 
@@ -389,6 +480,7 @@ def table_full(work: Path) -> str:
 
     pairs = sorted(_pairs(res), key=lambda p: (p[0]["material"], -p[0]["alpha"], p[0]["seed"]))
     rms = []
+    dagger = 0
     for nom, led in pairs:
         cells, plain = [], []
         rms += [nom["light_angle_rms_deg"], led["light_angle_rms_deg"]]
@@ -400,12 +492,18 @@ def table_full(work: Path) -> str:
             for kind, label in (("all", "all"), ("material", nom["material"]), ("alpha", f"α {nom['alpha']:g}°")):
                 add(kind, label, m, g1 - g0)
             add("plain", "all", m, p)
-        lines.append(f"| {nom['material']} | {nom['alpha']:g} | {nom['seed']} | {nom['light_angle_rms_deg']:.3f} / "
+        old_chart = any(r.get("chart_min_readable") is None for r in (nom, led))
+        dagger += old_chart
+        lines.append(f"| {nom['material']}{' †' if old_chart else ''} | {nom['alpha']:g} | {nom['seed']} | "
+                     f"{nom['light_angle_rms_deg']:.3f} / "
                      f"{led['light_angle_rms_deg']:.3f} | {led['theta_i_rms_deg']:.3f} / {led['phi_i_rms_deg']:.3f} | "
                      f"{100 * nom['image_rel_rms_rig']:.2f} / {100 * led['image_rel_rms_rig']:.2f} | {cells[0]} | "
                      f"{cells[1]} | {' / '.join(plain)} |")
     if not pairs:
         return "\n".join(lines)
+    if dagger:
+        lines += ["", "† processed before chart patches readable in fewer than a quarter of the grid frames were "
+                  "left out of the colour fit (`btfscan.process.chart_medians`; `docs/processing.md`)."]
     lines += ["", f"Light angle RMS over the {len(rms)} captures: {min(rms):.3f}–{max(rms):.3f}° "
               f"(≤ 0.3° in {sum(r <= 0.3 for r in rms)} of {len(rms)}).", "",
               "Paired difference of the gap (LED errors − nominal rig), mean ± standard error over the pairs "
@@ -417,12 +515,62 @@ def table_full(work: Path) -> str:
             parts += [f"{label} {_stat(v)}" for (k, label, mm), v in sorted(groups.items()) if k == kind and mm == m]
         parts.append(f"against the nominal rig's sparse path {_stat(groups[('plain', 'all', m)])}")
         lines.append(f"* `{m}`: " + "; ".join(parts))
+    lines += _swap_table(work / "full", pairs)
     times = [r["times"][x] for r in res.values() for x in ("simulate_s", "process_s", "end_to_end_s")]
     n = len(res)
     lines += ["", f"Per capture, mean over {n}: simulate {np.mean(times[0::3]):.0f} s, process "
               f"{np.mean(times[1::3]):.0f} s, end to end (both methods) {np.mean(times[2::3]):.0f} s (a shared 2-core "
               "machine)."]
     return "\n".join(lines)
+
+
+def _swap_table(work: Path, pairs) -> list[str]:
+    """The ``swap`` step's table: the gap difference split into the rigs' geometry and what is left."""
+    f = work / "swap.json"
+    sw = json.loads(f.read_text()) if f.exists() else {}
+    lines = ["", "Each capture's processing errors (its labels' errors and its texels' error field) on the other rig "
+             "of its pair (`swap --work DIR/full`; `additive`, dB): \"geometry\" = what the other rig's directions "
+             "make of the same errors, \"left\" = the gap difference minus it, once with each capture's errors, "
+             "and their mean; \"gains out\" = each capture's gap with its global colour and exposure error taken "
+             "out (one gain a colour channel); \"one matrix\" = both captures' images with the pair's mean colour "
+             "matrix instead of their own (where the results record them).", "",
+             "| pair | gap: nominal / LED errors | nominal errors on the LED rig | LED errors on the nominal rig | "
+             "geometry | left | left, mean | gains out: gap nominal / LED errors / difference | colour gains R, G, B: "
+             "nominal / LED errors | one matrix: gap nominal / LED errors / difference |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    left: dict = {}
+    geo, gains_out, one_matrix = [], [], []
+    for nom, led in pairs:
+        k = f"{nom['material']}-a{nom['alpha']:g}-s{nom['seed']}"
+        if k not in sw:
+            continue
+        g0, g1 = nom["by_method"]["additive"]["psnr_gap_rig_db"], led["by_method"]["additive"]["psnr_gap_rig_db"]
+        n_on_l = sw[k]["additive"]["nominal_errors_on_led-errors_rig_db"]
+        l_on_n = sw[k]["additive"]["led-errors_errors_on_nominal_rig_db"]
+        geo1, geo2 = n_on_l - g0, g1 - l_on_n
+        mean = (g1 - g0 - geo1 + g1 - g0 - geo2) / 2
+        geo.append((geo1 + geo2) / 2)
+        for label in ("all", nom["material"], f"α {nom['alpha']:g}°", f"{nom['material']} α {nom['alpha']:g}°"):
+            left.setdefault(label, []).append(mean)
+        h0, h1 = (sw[k]["additive"][f"{r}_gap_gains_removed_db"] for r in RIGS)
+        gains_out.append(h1 - h0)
+        cg = " / ".join(", ".join(f"{x:.3f}" for x in sw[k]["additive"][f"{r}_channel_gains"]) for r in RIGS)
+        mm = "–"
+        if "led-errors_gap_mean_colour_matrix_db" in sw[k]["additive"]:
+            m0, m1 = (sw[k]["additive"][f"{r}_gap_mean_colour_matrix_db"] for r in RIGS)
+            one_matrix.append(m1 - m0)
+            mm = f"{m0:.3f} / {m1:.3f} / {m1 - m0:+.3f}"
+        lines.append(f"| {k} | {g0:.3f} / {g1:.3f} | {n_on_l:.3f} | {l_on_n:.3f} | {geo1:+.3f} / {geo2:+.3f} | "
+                     f"{g1 - g0 - geo1:+.3f} / {g1 - g0 - geo2:+.3f} | {mean:+.3f} | {h0:.3f} / {h1:.3f} / "
+                     f"{h1 - h0:+.3f} | {cg} | {mm} |")
+    if not geo:
+        return []
+    lines += ["", f"* geometry (mean of both ways) {_stat(geo)}; left: " +
+              "; ".join(f"{label} {_stat(v)}" for label, v in left.items()),
+              f"* the gap difference with each capture's colour gains taken out: {_stat(gains_out)}"]
+    if one_matrix:
+        lines.append(f"* the gap difference with one colour matrix for both captures: {_stat(one_matrix)}")
+    return lines
 
 
 def cmd_table(a) -> None:
@@ -438,7 +586,7 @@ def cmd_table(a) -> None:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "amplify", "table"):
+    for name in ("run", "amplify", "swap", "table"):
         q = sub.add_parser(name)
         q.add_argument("--work", required=True, help="folder of the captures' results (kept between calls)")
         if name == "run":
@@ -455,7 +603,7 @@ def main(argv=None) -> None:
         if name == "table":
             q.add_argument("--docs", help="write the tables into this page (e.g. docs/lights.md)")
     a = p.parse_args(argv)
-    {"run": cmd_run, "amplify": cmd_amplify, "table": cmd_table}[a.cmd](a)
+    {"run": cmd_run, "amplify": cmd_amplify, "swap": cmd_swap, "table": cmd_table}[a.cmd](a)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,9 @@ Stages, each a pure function usable on its own:
   :func:`plane_frame_picks`, :func:`count_decodes` (how often each frame was decoded)
   and :class:`FramePixels` (a decoded frame converted to RGB only where it is read)
 - calibration: :func:`calibrate_camera`, :class:`Undistorter`
-- registration: :func:`detect_border`, :func:`solve_pose`, :func:`projection_map`,
-  :func:`fit_sample_plane` (PCA-compression criterion)
+- registration: :func:`detect_border` (seeded by a neighbouring frame's corners: only the
+  pixels :func:`hint_band` lists are read; :class:`BeyondBand`), :func:`solve_pose`,
+  :func:`projection_map`, :func:`fit_sample_plane` (PCA-compression criterion)
 - directions: :func:`view_angles`, :func:`light_position`, :func:`light_angles`; the LEDs'
   directions measured from the light calibration recording: :func:`estimate_lights`
   (:class:`LightEstimate`; docs/lights.md)
@@ -69,8 +70,10 @@ from btfscan.process._frames import (
 from btfscan.process._video import StoredFrame, VideoColour, frame_rgb, resolve_colour
 from btfscan.process._pixels import FramePixels
 from btfscan.process._photometric import (
+    CHART_MIN_READABLE,
     black_ring_points,
     block_log_means,
+    chart_medians,
     compensation_factor,
     delta_e2000,
     eval_surface,
@@ -87,11 +90,13 @@ from btfscan.process._select import CLIPPED_WARN, capture_warnings
 from btfscan.process._slice import FrameRegistrar
 from btfscan.process._stages import CaptureInputs, calibration_frames, load_inputs
 from btfscan.process._register import (
+    BeyondBand,
     BoardLayout,
     SamplePlane,
     detect_border,
     fit_sample_plane,
     from_lattice,
+    hint_band,
     lattice_nodes,
     pca_residual,
     projection_map,
@@ -106,11 +111,11 @@ __all__ = [
     "CaptureCheck", "Problem", "VideoCheck", "check_capture",
     "CLIPPED_WARN", "CaptureInputs", "FrameRegistrar", "VideoInfo", "calibration_frames", "capture_warnings",
     "file_fingerprint", "load_inputs", "stage_key",
-    "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
+    "BeyondBand", "BoardLayout", "CameraModel", "FrameScan", "FrameSelection", "ProcessSettings", "RotationModel",
     "SamplePlane", "StageCache", "Undistorter", "black_ring_points", "block_log_means", "calibrate_camera",
     "compensation_factor", "decode_frames", "delta_e2000", "detect_border", "eval_surface", "find_checkerboard",
-    "fit_colour_matrix", "fit_flat_fields", "fit_rotation", "fit_sample_plane", "fit_surface", "flat_field",
-    "from_lattice", "grid_window", "lattice_nodes", "led_irradiance", "light_angles", "light_position",
+    "chart_medians", "CHART_MIN_READABLE", "fit_colour_matrix", "fit_flat_fields", "fit_rotation", "fit_sample_plane", "fit_surface", "flat_field",
+    "from_lattice", "grid_window", "hint_band", "lattice_nodes", "led_irradiance", "light_angles", "light_position",
     "linearize", "nominal_rotation", "pca_residual", "process_capture", "projection_map", "resample_azimuth",
     "sample_frame_rotation", "scan_video", "select_frames", "solve_pose", "texel_grid_mm", "video_info",
     "view_angles", "warp", "window_weights",

@@ -121,6 +121,16 @@ class Undistorter:
     def region_from(self, read, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
         """:meth:`region` of a frame of which only the pixels it reads are made: ``read(sx0, sy0,
         sx1, sy1)`` returns the distorted frame's box [sy0:sy1, sx0:sx1] (the same values)."""
+        sx0, sy0, sx1, sy1 = self.source_box(x0, y0, x1, y1)
+        src = read(sx0, sy0, sx1, sy1)
+        m1 = self.map1[y0:y1, x0:x1]
+        h, w = m1.shape[:2]
+        shifted = (m1.reshape(h, 2 * w) - np.tile(np.array([sx0, sy0], np.int16), w)).reshape(h, w, 2)  # rows at once
+        return cv2.remap(src, shifted, self.map2[y0:y1, x0:x1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def source_box(self, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
+        """The distorted frame's box (sx0, sy0, sx1, sy1) that :meth:`region_from` reads for the
+        undistorted box [y0:y1, x0:x1]: its bilinear taps, clipped to the frame."""
         m1 = self.map1[y0:y1, x0:x1]
         if self._monotone is None:  # source x grows along rows, y down columns: a sane lens
             mx, my = self.map1[..., 0].astype(np.int32), self.map1[..., 1].astype(np.int32)
@@ -135,7 +145,4 @@ class Undistorter:
         sx1 = max(min(self.camera.width, int(hi[0]) + 2), sx0 + 1)
         sy1 = max(min(self.camera.height, int(hi[1]) + 2), sy0 + 1)
         sx0, sy0 = min(sx0, sx1 - 1), min(sy0, sy1 - 1)
-        src = read(sx0, sy0, sx1, sy1)
-        h, w = m1.shape[:2]
-        shifted = (m1.reshape(h, 2 * w) - np.tile(np.array([sx0, sy0], np.int16), w)).reshape(h, w, 2)  # rows at once
-        return cv2.remap(src, shifted, self.map2[y0:y1, x0:x1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return sx0, sy0, sx1, sy1

@@ -291,6 +291,37 @@ def fit_colour_matrix(measured: NDArray, reference: NDArray, *, weights: NDArray
     return X.T
 
 
+#: a chart patch enters the colour fit only if it is readable (unclipped) in at least this share
+#: of the grid frames
+CHART_MIN_READABLE = 0.25
+
+
+def chart_medians(readings: NDArray, *, min_readable: float = CHART_MIN_READABLE
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Each patch's median reading over the frames, from per-frame readings (n_frames, n_patches, 3),
+    NaN where a frame's patch was clipped; and which patches are readable in at least
+    ``min_readable`` of the frames (the others' medians are NaN).
+
+    A patch clipped in most frames is read only in the frames where it is just short of clipping,
+    with its weak channels a few 8-bit codes above zero; a median of those few is biased, and
+    whether a capture has two such frames or none moves the 3×3 colour matrix (paper §IV-D,
+    the chart's colour correction) by more than all the other patches' noise.
+
+    >>> r = np.full((8, 2, 3), 0.5); r[1:, 1] = np.nan   # the second patch readable in 1 of 8
+    >>> med, ok = chart_medians(r)
+    >>> ok.tolist(), bool(np.isnan(med[1]).all())
+    ([True, False], True)
+    """
+    r = np.asarray(readings, np.float64)
+    if r.ndim != 3 or r.shape[2] != 3:
+        raise ValueError(f"chart readings must be (n_frames, n_patches, 3), got shape {r.shape}")
+    readable = np.all(np.isfinite(r), axis=2)  # (n_frames, n_patches)
+    ok = readable.any(axis=0) & (readable.mean(axis=0) >= min_readable)
+    med = np.full(r.shape[1:], np.nan)
+    med[ok] = np.nanmedian(r[:, ok], axis=0)
+    return med, ok
+
+
 def delta_e2000(rgb_a: NDArray, rgb_b: NDArray) -> NDArray[np.float64]:
     """CIEDE2000 between linear sRGB (D65) albedos, per row."""
     import colour

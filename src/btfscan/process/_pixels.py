@@ -87,6 +87,18 @@ class FramePixels:
         _yuv_to_rgb(Y[ay0:by1, ax0:bx1], U[cs], V[cs], sx, sy, self._coef, tmp)
         return tmp[y0 - oy - ay0:, x0 - ox - ax0:]
 
+    def linear_region(self, x0: int, y0: int, x1: int, y1: int, lut: NDArray[np.float32]) -> NDArray[np.float32]:
+        """``lut[region(x0, y0, x1, y1)]`` (H, W, 3) float32: each converted 8-bit value looked up
+        in ``lut`` (256,), in one compiled pass without the 8-bit image."""
+        if self._planes is not None:
+            Y, U, V, sx, sy, ox, oy = self._planes
+            if x0 >= ox and y0 >= oy and x1 <= ox + Y.shape[1] and y1 <= oy + Y.shape[0]:
+                out = np.empty((max(0, y1 - y0), max(0, x1 - x0), 3), np.float32)
+                _linear_samples(Y, U, V, y0 - oy, x0 - ox, sx, sy, self._coef, np.ascontiguousarray(lut, np.float32),
+                                out)
+                return out
+        return np.ascontiguousarray(lut, np.float32)[self.region(x0, y0, x1, y1)]
+
     def pixels(self, ys: NDArray, xs: NDArray) -> NDArray[np.uint8]:
         """``full()[ys, xs]`` (N, 3) of integer pixel coordinates inside the frame."""
         if self._planes is None:
@@ -110,6 +122,24 @@ class FramePixels:
         import cv2
 
         return cv2.cvtColor(self.region(x0, y0, x1, y1), cv2.COLOR_RGB2GRAY)
+
+    def gray_taps(self, taps: NDArray, x0: int, y0: int, x1: int, y1: int, *,
+                  relative: bool = False) -> NDArray[np.uint8] | None:
+        """:meth:`gray_region` (x0, y0, x1, y1) where a bilinear sample at the integer positions
+        ``taps`` (N, 2) x, y (in the frame, or in the box with ``relative``) reads it (each
+        position and the pixels right of and below it, clamped into the box as
+        :func:`cv2.remap`'s ``BORDER_REPLICATE`` clamps them); the other pixels 0. None where the
+        frame is not planar YCbCr or the box leaves a kept frame's region (the caller converts
+        the whole box then)."""
+        if self._planes is None:
+            return None
+        Y, U, V, sx, sy, ox, oy = self._planes
+        if x0 < ox or y0 < oy or x1 > ox + Y.shape[1] or y1 > oy + Y.shape[0] or x1 <= x0 or y1 <= y0:
+            return None
+        out = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        _gray_taps(Y, U, V, np.ascontiguousarray(taps), 0 if relative else x0, 0 if relative else y0, y0 - oy,
+                   x0 - ox, sx, sy, self._coef, out)
+        return out
 
     def scatter(self, ys: NDArray, xs: NDArray, dest: NDArray, raw: NDArray, lin: NDArray,
                 lut: NDArray[np.float32]) -> bool:
@@ -151,21 +181,76 @@ def _gray_samples(Y, U, V, i0, j0, sx, sy, c, out):  # pragma: no cover - compil
     # _yuv_to_rgb's arithmetic for the box from (i0, j0), then OpenCV's RGB -> gray of 8-bit
     # values: (9798·R + 19235·G + 3735·B + 2^14) >> 15
     ly, rvv, guu, gvv, buu = _yuv_tables(c)
-    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
     H, W = out.shape
     for r in range(H):
         i = i0 + r
-        ci = i // sy
+        ci = i >> 1 if sy == 2 else i // sy
         for q in range(W):
             j = j0 + q
-            cj = j // sx
+            cj = j >> 1 if sx == 2 else j // sx  # a shift, not a division, for 4:2:x
+            out[r, q] = _gray_of(Y[i, j], U[ci, cj], V[ci, cj], ly, rvv, guu, gvv, buu)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _linear_samples(Y, U, V, i0, j0, sx, sy, c, lut, out):  # pragma: no cover - compiled
+    # _yuv_to_rgb's arithmetic for the box from (i0, j0), each 8-bit value then looked up in lut
+    ly, rvv, guu, gvv, buu = _yuv_tables(c)
+    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
+    H, W = out.shape[:2]
+    for r in range(H):
+        i = i0 + r
+        ci = i >> 1 if sy == 2 else i // sy
+        for q in range(W):
+            j = j0 + q
+            cj = j >> 1 if sx == 2 else j // sx
             yy = ly[Y[i, j]]
             u = U[ci, cj]
             v = V[ci, cj]
-            R = np.int32(np.uint8(min(max(yy + rvv[v] + half, zero), top)))
-            G = np.int32(np.uint8(min(max(yy - guu[u] - gvv[v] + half, zero), top)))
-            B = np.int32(np.uint8(min(max(yy + buu[u] + half, zero), top)))
-            out[r, q] = np.uint8((R * 9798 + G * 19235 + B * 3735 + 16384) >> 15)
+            out[r, q, 0] = lut[np.uint8(min(max(yy + rvv[v] + half, zero), top))]
+            out[r, q, 1] = lut[np.uint8(min(max(yy - guu[u] - gvv[v] + half, zero), top))]
+            out[r, q, 2] = lut[np.uint8(min(max(yy + buu[u] + half, zero), top))]
+
+
+@numba.njit(inline="always", nogil=True, error_model="numpy")
+def _gray_of(y, u, v, ly, rvv, guu, gvv, buu):  # pragma: no cover - compiled
+    half, zero, top = np.float32(0.5), np.float32(0.0), np.float32(255.0)
+    yy = ly[y]
+    R = np.int32(np.uint8(min(max(yy + rvv[v] + half, zero), top)))
+    G = np.int32(np.uint8(min(max(yy - guu[u] - gvv[v] + half, zero), top)))
+    B = np.int32(np.uint8(min(max(yy + buu[u] + half, zero), top)))
+    return np.uint8((R * 9798 + G * 19235 + B * 3735 + 16384) >> 15)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _gray_taps(Y, U, V, taps, tx0, ty0, i0, j0, sx, sy, c, out):  # pragma: no cover - compiled
+    # the pixels of the box (its first pixel at the planes' row i0, column j0) that a bilinear
+    # tap (taps − (tx0, ty0): in the box) reads, marked; then each marked one converted
+    # (_gray_samples' arithmetic)
+    H, W = out.shape
+    mark = np.zeros((H, W), np.bool_)
+    for k in range(taps.shape[0]):
+        tx, ty = np.int64(taps[k, 0]) - tx0, np.int64(taps[k, 1]) - ty0
+        if 0 <= tx and tx + 1 < W and 0 <= ty and ty + 1 < H:
+            mark[ty, tx] = True
+            mark[ty, tx + 1] = True
+            mark[ty + 1, tx] = True
+            mark[ty + 1, tx + 1] = True
+        else:
+            a, a1 = min(max(tx, 0), W - 1), min(max(tx + 1, 0), W - 1)
+            b, b1 = min(max(ty, 0), H - 1), min(max(ty + 1, 0), H - 1)
+            mark[b, a] = True
+            mark[b, a1] = True
+            mark[b1, a] = True
+            mark[b1, a1] = True
+    ly, rvv, guu, gvv, buu = _yuv_tables(c)
+    for r in range(H):
+        i = i0 + r
+        ci = i >> 1 if sy == 2 else i // sy
+        for q in range(W):
+            if mark[r, q]:
+                j = j0 + q
+                cj = j >> 1 if sx == 2 else j // sx
+                out[r, q] = _gray_of(Y[i, j], U[ci, cj], V[ci, cj], ly, rvv, guu, gvv, buu)
 
 
 def _convert_samples(Y, U, V, ys, xs, sx, sy, coef) -> NDArray[np.uint8]:

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
@@ -234,6 +235,10 @@ def _edge_crossings(img, base, n, s, off, ok):  # pragma: no cover - compiled
     i10, i90 = int(np.floor(p10)), int(np.floor(p90))
     j10, j90 = min(i10 + 1, m - 1), min(i90 + 1, m - 1)
     f10, f90 = np.float32(p10 - i10), np.float32(p90 - i90)
+    # the order statistics i10, j10 (of the nl smallest) and i90, j90 (of the nh largest)
+    nl, nh = j10 + 1, m - i90
+    low = np.empty(nl, np.float32)
+    high = np.empty(nh, np.float32)
     for i in range(base.shape[0]):
         for j in range(m):
             x = base[i, 0] + s[j] * n[0]
@@ -250,9 +255,9 @@ def _edge_crossings(img, base, n, s, off, ok):  # pragma: no cover - compiled
             v += img[iy1, ix] * ty * (1.0 - tx)
             v += img[iy1, ix1] * ty * tx
             prof[j] = np.float32(v)
-        srt = np.sort(prof)
-        lo = srt[i10] + f10 * (srt[j10] - srt[i10])
-        hi = srt[i90] + f90 * (srt[j90] - srt[i90])
+        _extremes(prof, low, high)  # np.sort(prof)[:nl] and [m − nh:], without sorting the rest
+        lo = low[i10] + f10 * (low[j10] - low[i10])
+        hi = high[i90 - (m - nh)] + f90 * (high[j90 - (m - nh)] - high[i90 - (m - nh)])
         mid = (lo + hi) / np.float32(2)
         best, k = 10**6, -1
         for j in range(m - 1):
@@ -266,6 +271,41 @@ def _edge_crossings(img, base, n, s, off, ok):  # pragma: no cover - compiled
             d = a - b
             frac = a / (d if d != 0 else np.float32(1))
             off[i] = s[k] + frac * np.float32(0.25)
+
+
+@numba.njit(cache=True, nogil=True)
+def _extremes(a, low, high):  # pragma: no cover - compiled
+    """``low`` = the ``low.size`` smallest values of ``a`` ascending, ``high`` = its ``high.size``
+    largest ascending (``np.sort(a)``'s first and last ones; no NaN in ``a``), by insertion into
+    the two short sorted lists.
+
+    >>> a = np.random.default_rng(0).integers(0, 9, 71).astype(np.float32)
+    >>> low, high = np.empty(9, np.float32), np.empty(8, np.float32); _extremes(a, low, high)
+    >>> bool(np.array_equal(low, np.sort(a)[:9]) and np.array_equal(high, np.sort(a)[-8:]))
+    True
+    """
+    nl, nh = low.size, high.size
+    kl = kh = 0
+    for i in range(a.size):
+        v = a[i]
+        if kl < nl or v < low[nl - 1]:
+            j = min(kl, nl - 1)
+            while j > 0 and low[j - 1] > v:
+                low[j] = low[j - 1]
+                j -= 1
+            low[j] = v
+            kl = min(kl + 1, nl)
+        # high kept descending while filling: high[0] the largest
+        if kh < nh or v > high[nh - 1]:
+            j = min(kh, nh - 1)
+            while j > 0 and high[j - 1] < v:
+                high[j] = high[j - 1]
+                j -= 1
+            high[j] = v
+            kh = min(kh + 1, nh)
+    # ascending, as np.sort gives them
+    for i in range(nh // 2):
+        high[i], high[nh - 1 - i] = high[nh - 1 - i], high[i]
 
 
 def _subpixel_side(gray_f: NDArray, line: NDArray, p: NDArray, q: NDArray, inside: NDArray, *,
@@ -345,6 +385,134 @@ def _blurred_window(gray: NDArray[np.uint8], pts: NDArray, *, sigma: float) -> t
     return np.ascontiguousarray(big[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0]), (x0, y0)
 
 
+class BeyondBand(Exception):
+    """:func:`detect_border` with ``band_only`` would read pixels beyond :func:`hint_band`'s."""
+
+
+def _hint_band_width(quad: NDArray) -> float:
+    """The half-width of the band :func:`detect_border` searches each side of ``quad`` in."""
+    side = np.min(np.hypot(*(np.roll(quad, -1, axis=0) - quad).T))
+    return max(3.0, 0.015 * side)
+
+
+def _band_radius(band: float, passes: int = 2) -> float:
+    """Pixels around a hint's side that :func:`hint_band` lists: the profiles' half-length
+    (``band`` + 2), the bilinear neighbour and, for a second pass, 3.5 px for the first pass to
+    move the side (on 720p frames of the full turn, 99.5 % of the sides move less)."""
+    return band + 2.0 + (5.0 if passes > 1 else 1.5)
+
+
+def _inside(quad: NDArray, shape: tuple[int, ...], margin: float) -> bool:
+    h, w = shape[:2]
+    return bool(np.all(quad >= margin) and np.all(quad[:, 0] <= w - 1 - margin)
+                and np.all(quad[:, 1] <= h - 1 - margin))
+
+
+def _profile_reach(line: NDArray, p: NDArray, q: NDArray, half: float) -> float:
+    """How far from the segment p–q the profiles of :func:`_subpixel_side` refining ``line``
+    (between p and q projected onto it) reach: the largest distance of the corners of the
+    area they sample (the distance to a segment is convex: its largest value over the area's
+    parallelogram is at a corner)."""
+    nx, ny, c = float(line[0]), float(line[1]), float(line[2])
+    px, py, qx, qy = float(p[0]), float(p[1]), float(q[0]), float(q[1])
+    dp, dq = nx * px + ny * py + c, nx * qx + ny * qy + c
+    p0x, p0y, q0x, q0y = px - dp * nx, py - dp * ny, qx - dq * nx, qy - dq * ny
+    t = _profile_positions(120)
+    dx, dy = qx - px, qy - py
+    dd = max(dx * dx + dy * dy, 1e-300)
+    worst = 0.0
+    for tt in (float(t[0]), float(t[-1])):
+        ex, ey = p0x + tt * (q0x - p0x), p0y + tt * (q0y - p0y)
+        for sgn in (half, -half):
+            x, y = ex + sgn * nx, ey + sgn * ny
+            u = min(max(((x - px) * dx + (y - py) * dy) / dd, 0.0), 1.0)
+            d = math.hypot(x - (px + u * dx), y - (py + u * dy))
+            if not math.isfinite(d):
+                return float("inf")
+            worst = max(worst, d)
+    return worst
+
+
+def hint_band(hint: NDArray, shape: tuple[int, int], *, passes: int = 2) -> NDArray[np.int64]:
+    """The flat indices (row-major, ascending) of the pixels of an image of ``shape`` (h, w)
+    that :func:`detect_border` with this ``hint`` and ``passes`` reads (``band_only``): those
+    near the hint's sides (a superset: each row's span of the strip around each side's line,
+    within the side's bounding box grown by the strip's width)."""
+    quad = np.asarray(hint, np.float64)
+    r = _band_radius(_hint_band_width(quad), passes)
+    segs = np.concatenate([quad, np.roll(quad, -1, axis=0)], axis=1)  # (4, 4): p, q
+    h, w = int(shape[0]), int(shape[1])
+    counts = np.zeros(h, np.int64)
+    spans = np.zeros((h, 4, 2), np.int64)
+    _band_spans(segs, float(r), h, w, spans, counts)
+    out = np.empty(int(counts.sum()), np.int64)
+    _band_fill(spans, w, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_spans(segs, r, h, w, spans, counts):  # pragma: no cover - compiled
+    # per row y and side: the columns [a, b) within r of the side's line (pixel centres at
+    # integers) and of its bounding box grown by r; the spans of a row merged, sorted
+    for y in range(h):
+        m = 0
+        for s in range(segs.shape[0]):
+            px, py, qx, qy = segs[s, 0], segs[s, 1], segs[s, 2], segs[s, 3]
+            if y < min(py, qy) - r or y > max(py, qy) + r:
+                continue
+            dx, dy = qx - px, qy - py
+            ln = np.sqrt(dx * dx + dy * dy)
+            if ln == 0.0:
+                continue
+            nx, ny = -dy / ln, dx / ln  # unit normal: the distance of (x, y) is |nx·(x−px) + ny·(y−py)|
+            lo, hi = min(px, qx) - r, max(px, qx) + r
+            c = ny * (y - py)
+            if abs(nx) > 1e-9:
+                x_a = px + (-r - c) / nx
+                x_b = px + (r - c) / nx
+                if x_a > x_b:
+                    x_a, x_b = x_b, x_a
+                lo, hi = max(lo, x_a), min(hi, x_b)
+            elif abs(c) > r:
+                continue
+            a = max(int(np.floor(lo)), 0)
+            b = min(int(np.ceil(hi)) + 1, w)
+            if b > a:
+                spans[y, m, 0], spans[y, m, 1] = a, b
+                m += 1
+        # sort the row's spans by start (at most four) and merge overlapping ones
+        for i in range(1, m):
+            j = i
+            while j > 0 and spans[y, j - 1, 0] > spans[y, j, 0]:
+                t0, t1 = spans[y, j - 1, 0], spans[y, j - 1, 1]
+                spans[y, j - 1, 0], spans[y, j - 1, 1] = spans[y, j, 0], spans[y, j, 1]
+                spans[y, j, 0], spans[y, j, 1] = t0, t1
+                j -= 1
+        k = 0
+        for i in range(m):
+            if k > 0 and spans[y, i, 0] <= spans[y, k - 1, 1]:
+                spans[y, k - 1, 1] = max(spans[y, k - 1, 1], spans[y, i, 1])
+            else:
+                spans[y, k, 0], spans[y, k, 1] = spans[y, i, 0], spans[y, i, 1]
+                k += 1
+        for i in range(k, 4):
+            spans[y, i, 0], spans[y, i, 1] = 0, 0
+        n = 0
+        for i in range(k):
+            n += spans[y, i, 1] - spans[y, i, 0]
+        counts[y] = n
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_fill(spans, w, out):  # pragma: no cover - compiled
+    k = 0
+    for y in range(spans.shape[0]):
+        for i in range(spans.shape[1]):
+            for x in range(spans[y, i, 0], spans[y, i, 1]):
+                out[k] = y * w + x
+                k += 1
+
+
 def detect_border(
     gray: NDArray[np.uint8],
     layout: BoardLayout,
@@ -354,6 +522,8 @@ def detect_border(
     response: str | None = "srgb",
     allow_ambiguous: bool = False,
     hint: NDArray | None = None,
+    band_only: bool = False,
+    passes: int = 2,
 ) -> BorderDetection:
     """Find the border's outer corners in an undistorted 8-bit gray frame and orient them by the dot.
 
@@ -362,9 +532,15 @@ def detect_border(
     to within a few pixels (a neighbouring frame's, moved by the arm's rotation): the coarse
     search, the Hough transform and the dot are skipped (each side of the hint is refined by two
     sub-pixel passes, the first standing for the Hough line: within 0.01 px of it on 720p frames),
-    and the corners keep the hint's order."""
+    and the corners keep the hint's order; ``passes`` 1: one pass per side (a hint within the
+    profiles' reach of the edge, such as a neighbouring frame's: the edge's crossings lie on it
+    whatever the profiles' direction). ``band_only`` (with ``hint``): only the pixels of
+    ``gray`` that :func:`hint_band` lists are defined; :class:`BeyondBand` is raised where the
+    refinement would read others (the caller then gives the whole image)."""
     if hint is not None:
         quad = np.asarray(hint, np.float64)
+        if band_only and not _inside(quad, gray.shape, 0.0):
+            raise BeyondBand("the hint's corners leave the image")
     else:
         quad = _coarse_quad(gray)
         if quad is None:
@@ -379,8 +555,8 @@ def detect_border(
         from btfscan.process._photometric import linearize
 
         g = linearize(gray, response, scale=255.0)
-    else:
-        g = gray.astype(np.float32)
+    else:  # the values as they are (a float32 image: not copied)
+        g = gray if gray.dtype == np.float32 else gray.astype(np.float32)
     lines = []
     for i in range(4):
         p, q = quad[i], quad[(i + 1) % 4]
@@ -388,6 +564,11 @@ def detect_border(
             ln = _hough_side(edges, p, q, band)
         else:  # the hint's side is within a few pixels: a first sub-pixel pass stands for the Hough line
             ln = _subpixel_side(g, _line_through(p, q), p, q, quad.mean(axis=0), half=band + 2.0)
+            if passes < 2:
+                lines.append(ln)
+                continue
+            if band_only and _profile_reach(ln, p, q, band + 2.0) > _band_radius(band) - 1.5:
+                raise BeyondBand("the first pass moved the side beyond the band")
         ln = _subpixel_side(g, ln, p, q, quad.mean(axis=0), half=band + 2.0)
         lines.append(ln)
     lines = np.array(lines)
@@ -491,21 +672,27 @@ PROJECTION_LATTICE = 10
 
 
 def projection_map(rvec, tvec, K, dist, *, size, pitch_mm, origin_mm=(0.0, 0.0), plane=SamplePlane(),
-                   exact: bool = False):
+                   exact: bool = False, planes: bool = False):
     """Raw-frame pixel coordinates (H, W, 2) float32 of each output texel on the sample plane.
 
     Large maps project a lattice of every :data:`PROJECTION_LATTICE`-th texel (and the last) and
-    interpolate it bicubically, 30× faster than projecting every texel; ``exact`` projects all."""
+    interpolate it bicubically, 30× faster than projecting every texel; ``exact`` projects all.
+    ``planes``: the map as two (H, W) arrays, x and y (the same values, without interleaving
+    them; :func:`cv2.remap` takes them as they are)."""
     h, w = (size, size) if np.isscalar(size) else size
     step = PROJECTION_LATTICE
     if exact or min(h, w) < 4 * step:
         x, y = texel_grid_mm(size, pitch_mm, origin_mm)
-        return _project(np.stack([x, y, plane.z(x, y)], axis=-1), rvec, tvec, K, dist).astype(np.float32)
+        pm = _project(np.stack([x, y, plane.z(x, y)], axis=-1), rvec, tvec, K, dist).astype(np.float32)
+        return (np.ascontiguousarray(pm[..., 0]), np.ascontiguousarray(pm[..., 1])) if planes else pm
     rows, cols = lattice_nodes(h, step), lattice_nodes(w, step)
     x = origin_mm[0] + (cols + 0.5 - w / 2) * pitch_mm
     y = origin_mm[1] + (h / 2 - rows - 0.5) * pitch_mm
     xx, yy = np.meshgrid(x, y)
     node = _project(np.stack([xx, yy, plane.z(xx, yy)], axis=-1), rvec, tvec, K, dist)
+    if planes:
+        m = _lattice_product(node, rows, cols, (h, w))  # (H, 2, W) float64
+        return m[:, 0, :].astype(np.float32), m[:, 1, :].astype(np.float32)
     return from_lattice(node, rows, cols, (h, w))
 
 
@@ -524,17 +711,26 @@ def from_lattice(node: NDArray, rows: NDArray, cols: NDArray, shape: tuple[int, 
     node = np.asarray(node, np.float64)
     if min(len(rows), len(cols)) < 2:  # a single row or column: the nodes are every texel
         return node.astype(np.float32).reshape(tuple(shape) + node.shape[2:])
+    out = _lattice_product(node, rows, cols, shape)  # (H, C, W)
+    if out.shape[1] == 1:
+        return out.reshape(tuple(shape) + node.shape[2:]).astype(np.float32)
+    return out.transpose(0, 2, 1).astype(np.float32, order="C").reshape(tuple(shape) + node.shape[2:])
+
+
+def _lattice_product(node: NDArray[np.float64], rows: NDArray, cols: NDArray,
+                     shape: tuple[int, int]) -> NDArray[np.float64]:
+    """:func:`from_lattice`'s interpolant (H, C, W) float64, channels before columns (a lattice
+    of at least two rows and columns)."""
     # the interpolant is linear in the node values and separable: two small matrix products
     # with the axes' cardinal splines (computed once per lattice), which also release the GIL
-    A_r = _cardinal_splines(tuple(int(r) for r in rows), int(shape[0]))
-    A_c = _cardinal_splines(tuple(int(c) for c in cols), int(shape[1]))
+    A_r = _cardinal_splines(tuple(np.asarray(rows, np.int64).tolist()), int(shape[0]))
+    A_c = _cardinal_splines(tuple(np.asarray(cols, np.int64).tolist()), int(shape[1]))
     nr, nc = node.shape[:2]
     c = int(np.prod(node.shape[2:], dtype=np.int64))
     h, w = int(shape[0]), int(shape[1])
     # rows first: (H, nc·C); then the columns of every (row, channel) in one product
     t = (A_r @ node.reshape(nr, nc * c)).reshape(h, nc, c).transpose(0, 2, 1).reshape(h * c, nc)
-    out = (t @ A_c.T).reshape(h, c, w).transpose(0, 2, 1).astype(np.float32, order="C")
-    return out.reshape(tuple(shape) + node.shape[2:])
+    return (t @ A_c.T).reshape(h, c, w)
 
 
 @functools.lru_cache(maxsize=16)

@@ -10,9 +10,11 @@ a :class:`RegisteredSlice`.
 from __future__ import annotations
 
 import functools
+import threading
 from dataclasses import asdict, dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from btfscan._errors import BtfscanError
@@ -30,15 +32,16 @@ from btfscan.process._photometric import (
 )
 from btfscan.process._pixels import FramePixels
 from btfscan.process._register import (
+    BeyondBand,
     SamplePlane,
     camera_centre,
     detect_border,
     from_lattice,
+    hint_band,
     lattice_nodes,
     projection_map,
     solve_pose,
     texel_grid_mm,
-    warp,
 )
 from btfscan.process._select import FrameGeometry, SliceSelection, border_window, frame_geometry
 from btfscan.process._settings import SLICE_KEYS, WARP_INTERPOLATION, WINDOW_KEYS, ProcessSettings
@@ -87,8 +90,8 @@ class FrameRegistrar:
         which only the pixels read are converted)."""
         px = raw if isinstance(raw, FramePixels) else FramePixels(np.asarray(raw), None, label=label)
         H, W = px.shape[:2]
-        pm = projection_map(rvec, tvec, self.cam.K, self.cam.dist, size=self.n_px, pitch_mm=self.pitch,
-                            plane=self.plane)
+        pmx, pmy = projection_map(rvec, tvec, self.cam.K, self.cam.dist, size=self.n_px, pitch_mm=self.pitch,
+                                  plane=self.plane, planes=True)
         # black reference points (board plane) and chart points
         bp3 = self.bpts_3d
         img_pts, _ = cv2.projectPoints(bp3, rvec, tvec, self.cam.K, self.cam.dist)
@@ -100,8 +103,7 @@ class FrameRegistrar:
         # the part of the frame that is read (with the interpolation's margin)
         pts = [ip] + ([ipc] if ipc is not None else [])
         xy = np.concatenate([np.ascontiguousarray(p.T) for p in pts], axis=1)  # (2, N): fast row reductions
-        pmc = np.ascontiguousarray(pm.reshape(-1, 2).T)
-        clo, chi = pmc.min(axis=1), pmc.max(axis=1)
+        clo, chi = np.array([pmx.min(), pmy.min()]), np.array([pmx.max(), pmy.max()])
         lo, hi = np.minimum(xy.min(axis=1), clo), np.maximum(xy.max(axis=1), chi)
         x0, y0 = (max(0, int(np.floor(v)) - 4) for v in lo)
         x1, y1 = min(W, int(np.ceil(hi[0])) + 5), min(H, int(np.ceil(hi[1])) + 5)
@@ -113,10 +115,9 @@ class FrameRegistrar:
         cx1, cy1 = min(W, int(np.ceil(chi[0])) + 5), min(H, int(np.ceil(chi[1])) + 5)
         if cx1 - cx0 < 2 or cy1 - cy0 < 2:
             raise BtfscanError(f"{label}: the sample is not in the frame")
-        lin_crop = linearize(px.region(cx0, cy0, cx1, cy1), self.rig.camera.response)
-        crop = warp(lin_crop, pm - np.array([cx0, cy0], np.float32),
-                    interpolation=WARP_INTERPOLATION[self.settings.warp_interpolation])
-        np.maximum(crop, 0.0, out=crop)  # cubic/Lanczos ring below zero at dark edges
+        lin_crop = px.linear_region(cx0, cy0, cx1, cy1, _response_lut(self.rig.camera.response))
+        crop = cv2.remap(lin_crop, pmx - np.float32(cx0), pmy - np.float32(cy0),
+                         WARP_INTERPOLATION[self.settings.warp_interpolation], borderMode=cv2.BORDER_REFLECT)
         # the points: only the pixels their samples read, in a window of the frame's box
         lin, rawb = _point_pixels(px, pts, (x0, y0, x1, y1), self.rig.camera.response)
         tv, pv = view_angles(rvec, tvec, self.plane)
@@ -147,7 +148,7 @@ class FrameRegistrar:
         K_lat = compensation_factor(self.bpts[okp], vals[okp], Bref, self.lat_x, self.lat_y,
                                     degree=self.settings.black_degree, label=label, model_black=mb, model_target=mt)
         K = from_lattice(K_lat, self.lat_rows, self.lat_cols, (self.n_px, self.n_px))
-        crop *= K[..., None]
+        _clip_and_scale(crop, K)  # cubic/Lanczos ring below zero at dark edges: clipped, then times K
         kscale = float(K[self.n_px // 2, self.n_px // 2])
         if not chart:
             return crop, meas, None, kscale
@@ -165,6 +166,22 @@ class FrameRegistrar:
         return crop, meas, pv_, kscale
 
 
+@numba.njit(cache=True, nogil=True)
+def _clip_and_scale(crop, k):  # pragma: no cover - compiled
+    """``np.maximum(crop, 0, out=crop); crop *= k[..., None]`` in one pass (the same float32
+    values: NaN kept, −0 kept as ``np.maximum`` keeps it)."""
+    h, w, c = crop.shape
+    zero = np.float32(0.0)
+    for i in range(h):
+        for j in range(w):
+            kk = k[i, j]
+            for q in range(c):
+                v = crop[i, j, q]
+                if v < zero:
+                    v = zero
+                crop[i, j, q] = v * kk
+
+
 def _point_pixels(px: FramePixels, pts: list[np.ndarray], box: tuple[int, int, int, int],
                   response: str) -> tuple[np.ndarray, np.ndarray]:
     """(linear float32, 8-bit) images (h, w, 3) of the box (x0, y0, x1, y1) of frame ``px`` in
@@ -180,14 +197,28 @@ def _point_pixels(px: FramePixels, pts: list[np.ndarray], box: tuple[int, int, i
     xs = np.clip(q[:, 0:1] + step, x0, x1 - 1)[:, None, :]
     ys = np.clip(q[:, 1:2] + step, y0, y1 - 1)[:, :, None]
     idx = ((ys - y0) * w + (xs - x0)).ravel()
-    raw = np.empty((y1 - y0, w, 3), np.uint8)
-    lin = np.empty((y1 - y0, w, 3), np.float32)
+    raw, lin = _point_buffers((y1 - y0, w))
     ry, rx = idx // w + y0, idx % w + x0
     if not px.scatter(ry, rx, idx, raw.reshape(-1, 3), lin.reshape(-1, 3), _response_lut(response)):
         rgb = px.pixels(ry, rx)
         raw.reshape(-1, 3)[idx] = rgb
         lin.reshape(-1, 3)[idx] = linearize(rgb, response)
     return lin, raw
+
+
+_BUFFERS = threading.local()
+
+
+def _point_buffers(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Uninitialised (h, w, 3) uint8 and float32 images for :func:`_point_pixels`, the memory of
+    the thread's previous ones reused (its few pixels are written where the last frame's were:
+    in the cache, not on fresh pages)."""
+    n = int(shape[0]) * int(shape[1]) * 3
+    raw, lin = getattr(_BUFFERS, "raw", None), getattr(_BUFFERS, "lin", None)
+    if raw is None or raw.size < n:
+        raw, lin = np.empty(n, np.uint8), np.empty(n, np.float32)
+        _BUFFERS.raw, _BUFFERS.lin = raw, lin
+    return raw[:n].reshape(*shape, 3), lin[:n].reshape(*shape, 3)
 
 
 @functools.lru_cache(maxsize=4)
@@ -228,17 +259,27 @@ class RegisteredSlice:
         return self.selection.path
 
 
+#: sub-pixel passes per side of the border search of a frame averaged into a grid image, seeded
+#: by the grid frame's corners moved by the arm's rotation (within a few pixels of the edge)
+NEIGHBOUR_PASSES = 1
+
+
 def _neighbour_geometry(px: FramePixels, k: int, cam: CameraModel, und: Undistorter, layout, label: str, predict,
-                        near) -> FrameGeometry | str:
+                        near, *, response: str = "srgb") -> FrameGeometry | str:
     """:func:`~btfscan.process._select.frame_geometry` of frame ``k`` seeded by the pose ``near``
     (rvec, tvec, Δφ) of a measured frame: the border searched in its neighbourhood, of which only
     the pixels the undistortion reads are converted; the whole frame searched if it misses."""
     win = border_window(near, layout, cam, und)
     if win is not None:
         hint, x0, y0, x1, y1 = win
-        roi = und.region_from(px.gray_region, x0, y0, x1, y1)
         try:
-            d = detect_border(roi, layout, cam.K, label=f"{label} frame {k}", hint=hint)
+            try:  # first only the pixels near the hint's sides (the refinement reads no others)
+                band = _band_region(px, und, hint, x0, y0, x1, y1, response=response, passes=NEIGHBOUR_PASSES)
+                d = detect_border(band, layout, cam.K, label=f"{label} frame {k}", hint=hint, band_only=True,
+                                  response=None, passes=NEIGHBOUR_PASSES)
+            except BeyondBand:
+                d = detect_border(und.region_from(px.gray_region, x0, y0, x1, y1), layout, cam.K,
+                                  label=f"{label} frame {k}", hint=hint, response=response, passes=NEIGHBOUR_PASSES)
         except BtfscanError:
             d = None
         if d is not None:
@@ -247,6 +288,47 @@ def _neighbour_geometry(px: FramePixels, k: int, cam: CameraModel, und: Undistor
             C = camera_centre(rvec, tvec)
             return FrameGeometry(int(k), corners, rvec, tvec, float(np.degrees(np.arctan2(C[1], C[0])) % 360.0))
     return frame_geometry(px.full(), k, cam, und, layout, label, predict)
+
+
+#: the undistorted band's samples are remapped in rows of this many (a map of any length)
+_BAND_ROW = 1024
+
+
+def _band_region(px: FramePixels, und: Undistorter, hint: np.ndarray, x0: int, y0: int, x1: int,
+                 y1: int, *, response: str, passes: int = 2) -> np.ndarray:
+    """``linearize(und.region_from(px.gray_region, x0, y0, x1, y1), response, scale=255)`` at the
+    pixels :func:`~btfscan.process._register.hint_band` lists for ``hint`` (the same float32
+    values), 0 at the others: only those pixels are undistorted, and only the frame's pixels they
+    read converted."""
+    h, w = y1 - y0, x1 - x0
+    idx = hint_band(hint, (h, w), passes=passes)
+    out = np.zeros((h, w), np.float32)
+    if not idx.size:
+        return out
+    sx0, sy0, sx1, sy1 = und.source_box(x0, y0, x1, y1)
+    # the band's entries of the undistortion maps (source positions relative to the box), in
+    # rows of _BAND_ROW, the last padded with (0, 0)
+    n = -(-idx.size // _BAND_ROW) * _BAND_ROW
+    m1s = np.zeros((n, 2), np.int16)
+    m2s = np.zeros(n, und.map2.dtype)
+    _band_maps(und.map1, und.map2, idx, w, x0, y0, sx0, sy0, m1s, m2s)
+    src = px.gray_taps(m1s[:idx.size], sx0, sy0, sx1, sy1, relative=True)
+    if src is None:
+        src = px.gray_region(sx0, sy0, sx1, sy1)
+    vals = cv2.remap(src, m1s.reshape(-1, _BAND_ROW, 2), m2s.reshape(-1, _BAND_ROW), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    out.reshape(-1)[idx] = linearize(vals, response, scale=255.0).reshape(-1)[:idx.size]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_maps(map1, map2, idx, w, x0, y0, sx0, sy0, m1s, m2s):  # pragma: no cover - compiled
+    for k in range(idx.size):
+        r = idx[k] // w
+        y, x = y0 + r, x0 + idx[k] - r * w
+        m1s[k, 0] = map1[y, x, 0] - sx0
+        m1s[k, 1] = map1[y, x, 1] - sy0
+        m2s[k] = map2[y, x]
 
 
 def _window_members(s: SliceSelection, targets: np.ndarray, settings: ProcessSettings) -> dict[int, list]:

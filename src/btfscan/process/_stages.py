@@ -30,7 +30,9 @@ from btfscan.process._cache import StageCache, stage_key
 from btfscan.process._calib import CameraModel, calibrate_camera
 from btfscan.process._frames import VideoInfo, decode_frames, plane_frame_picks, video_info
 from btfscan.process._photometric import (
+    CHART_MIN_READABLE,
     block_log_means,
+    chart_medians,
     delta_e2000,
     fit_colour_matrix,
     fit_flat_fields,
@@ -246,15 +248,13 @@ def colour_stage(inputs: CaptureInputs, slices: list, settings: ProcessSettings)
     M = np.eye(3)
     ref = chart.rgb
     allv = np.concatenate([r.chart[[i for i, ro in enumerate(r.roles) if ro == "grid"]] for r in slices])
-    seen = np.any(np.all(np.isfinite(allv), axis=2), axis=0)  # patches readable in at least one frame
-    mean_meas = np.full(allv.shape[1:], np.nan)
-    mean_meas[seen] = np.nanmedian(allv[:, seen], axis=0)  # (24, 3)
-    okc = np.all(np.isfinite(mean_meas), axis=1)
+    mean_meas, okc = chart_medians(allv)  # (24, 3); patches clipped in most grid frames left out
     warnings = []
     if not okc.all():
         missing = ", ".join(chart.names[i] for i in np.flatnonzero(~okc))
-        warnings.append(f"{capture.chart}: patches {missing} saturated or unreadable in every grid frame; "
-                        f"colour matrix fitted on the other {int(okc.sum())}")
+        warnings.append(f"{capture.chart}: patches {missing} saturated or unreadable in more than "
+                        f"{1 - CHART_MIN_READABLE:.0%} of the grid frames; colour matrix fitted on the other "
+                        f"{int(okc.sum())} (clipped: lower the exposure; hidden: uncover the chart)")
     if okc.sum() < 6:
         raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} of "
                            f"{len(okc)} patches unsaturated in the grid frames): the chart is clipped (lower the "
