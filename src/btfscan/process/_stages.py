@@ -254,7 +254,8 @@ def colour_stage(inputs: CaptureInputs, slices: list, settings: ProcessSettings)
         missing = ", ".join(chart.names[i] for i in np.flatnonzero(~okc))
         warnings.append(f"{capture.chart}: patches {missing} saturated or unreadable in more than "
                         f"{1 - CHART_MIN_READABLE:.0%} of the grid frames; colour matrix fitted on the other "
-                        f"{int(okc.sum())} (clipped: lower the exposure; hidden: uncover the chart)")
+                        f"{int(okc.sum())} (a light patch clipped: lower the exposure; hidden: uncover the "
+                        "chart; a saturated colour whose weak channel reads zero is left out at any exposure)")
     if okc.sum() < 6:
         raise BtfscanError(f"{capture.chart}: the colour chart could not be read (only {int(okc.sum())} of "
                            f"{len(okc)} patches unsaturated in the grid frames): the chart is clipped (lower the "
