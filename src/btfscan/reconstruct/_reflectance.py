@@ -87,22 +87,26 @@ def direction_geometry(directions: ArrayLike) -> NDArray[np.float64]:
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _frame(th):
-    """Normal n and rotated tangents u, w (each 3 floats) of nonlinear parameters ``th``."""
+def _normal_tangent(th):
+    """n = p/|p| with p = (sx, sy, 1), 1/|p|, the tangent t = a/|a| with a = e_x − nx·n, and 1/|a|
+    (nz ≥ 0.78, so e_x is never along n)."""
     sx = th[0]
     sy = th[1]
     inv = 1.0 / math.sqrt(1.0 + sx * sx + sy * sy)
     nx = sx * inv
     ny = sy * inv
     nz = inv
-    # t = e_x − nx n, normalised (nz ≥ 0.78, so e_x is never along n)
-    tx = 1.0 - nx * nx
-    ty = -nx * ny
-    tz = -nx * nz
-    tn = 1.0 / math.sqrt(tx * tx + ty * ty + tz * tz)
-    tx *= tn
-    ty *= tn
-    tz *= tn
+    ax = 1.0 - nx * nx
+    ay = -nx * ny
+    az = -nx * nz
+    tn = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
+    return nx, ny, nz, inv, ax * tn, ay * tn, az * tn, tn
+
+
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _frame(th):
+    """Normal n and rotated tangents u, w (each 3 floats) of nonlinear parameters ``th``."""
+    nx, ny, nz, _, tx, ty, tz, _ = _normal_tangent(th)
     # b = n × t
     bx = ny * tz - nz * ty
     by = nz * tx - nx * tz
@@ -118,12 +122,7 @@ def _frame_slope(th, e):
     """Derivatives of the frame of :func:`_frame` with respect to the slope ``e`` (0: sx, 1: sy):
     dn, du, dw (9 floats). n = p/|p| with p = (sx, sy, 1); t = a/|a| with a = e_x − nx·n; b = n × t;
     u, w = t, b turned by ψ about n."""
-    sx = th[0]
-    sy = th[1]
-    inv = 1.0 / math.sqrt(1.0 + sx * sx + sy * sy)
-    nx = sx * inv
-    ny = sy * inv
-    nz = inv
+    nx, ny, nz, inv, tx, ty, tz, tn = _normal_tangent(th)
     # dn = (e_slope − n_slope · n) / |p|
     ex = 1.0 if e == 0 else 0.0
     ey = 1.0 - ex
@@ -131,13 +130,6 @@ def _frame_slope(th, e):
     dnx = (ex - ne * nx) * inv
     dny = (ey - ne * ny) * inv
     dnz = (0.0 - ne * nz) * inv
-    ax = 1.0 - nx * nx
-    ay = -nx * ny
-    az = -nx * nz
-    tn = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
-    tx = ax * tn
-    ty = ay * tn
-    tz = az * tn
     # da = −(dnx n + nx dn); dt = (da − t (t·da)) / |a|
     dax = -(dnx * nx + nx * dnx)
     day = -(dnx * ny + nx * dny)
